@@ -1,0 +1,665 @@
+"""Point2Pose (WACV 2026): a generative model of 3D human pose from point clouds and pose history.
+
+Read beside the paper (shared/paper/point2pose.tex); every paper object is cited by its LaTeX label.
+Dimension letters, as the paper uses them:
+  B batch, T frames, N points per frame, G patches, M points per patch, J joints, I sampling iterations,
+  C channels. A pose X (J, 9) is [root-relative joint coordinates J (J, 3); 6D joint rotations R (J, 6)].
+Time conventions (fixed once, as the paper writes them):
+  DM     i = I is pure noise, i = 0 is the pose (abar_0 := 1, so the last DDIM step returns x0_pred);
+  OT-CFM i = 0 is noise, i = I is the pose (t = i / I).
+"""
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+# SMPL's kinematic tree: index 0 is the pelvis (root); LIPD and LiDARHuman26M use it.
+SMPL_PARENTS = (-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 20, 21)
+
+
+@dataclass
+class Point2PoseConfig:
+    # inputs (subsec:method_preliminaries, subsec:exp_imple)
+    T: int = 4                          # frames per window: T point clouds, T-1 history poses
+    N: int = 256                        # points per frame after FPS
+    J: int = 24                         # joints
+    parents: tuple = SMPL_PARENTS       # skeleton for the ST-GCN graph (a file's own for other skeletons)
+    # spatio-temporal point cloud encoder (subsec:method_pc_enc)
+    G: int = 32                         # patch centres by FPS (Point-BERT)
+    M: int = 16                         # points per patch: the centre and its M-1 nearest neighbours
+    k1: int = 64                        # F_local width (mini-PointNet)
+    k2: int = 64                        # F_global width (PointNet++ SSG)
+    sa_radius: float = 0.2              # PointNet++ ball-query radius (metres)
+    sa_nsample: int = 16                # PointNet++ points per ball
+    d_model: int = 128                  # width of the temporal / spatial MHSA
+    n_head: int = 4                     # heads in every attention
+    k_p: int = 128                      # F_p^st width
+    # joint-wise pose-point feature encoder (subsec:method_imu_enc)
+    gcn_width: int = 64                 # ST-GCN channels
+    gcn_blocks: int = 2                 # ST-GCN blocks
+    k_x: int = 64                       # F_x width
+    # factorized generative pose regressor (subsec:method_imu_reg)
+    d_denoiser: int = 128               # width of the cross-attention denoisers
+    denoiser_blocks: int = 1            # cross-attention blocks per denoiser (the paper writes one Attn)
+    generative: str = "cfm"             # "dm" (Point2Pose_DM) or "cfm" (Point2Pose_OT-CFM)
+    I: int = 20                         # sampling iterations
+    schedule: str = "cosine"            # DM noise schedule: "cosine" (abar_I ~ 0) or "linear" (1e-4..0.02)
+    eta: float = 1.0                    # DDIM eta; 1.0 is sigma_t as eq:dm_inference_perturb_coord writes it
+    sigma: float = 0.01                 # OT-CFM fixed noise sigma (Noise perturbation mechanism)
+    cfm_sampler: str = "literal"        # "literal": eq:cfm_inference_perturb with fresh noise; "euler": ODE step
+    train_i_closed: bool = False        # draw training i from all of [0, I] instead of the levels sampling visits
+    # ablations of tab:ablation and tab:supp_ablation
+    no_global: bool = False             # (a) w/o global feature: F_p = F_local
+    no_local: bool = False              # (b) w/o local feature: F_p = Duplicate(F_global, G)
+    no_temporal_attn: bool = False      # (c) average pooling over T instead of temporal MHSA
+    no_spatial_attn: bool = False       # (d) average pooling over G instead of spatial MHSA
+    no_pose_point: bool = False         # (e) w/o pose-point feature encoder: F_px = Duplicate(F_p^st, J)
+    joint_denoiser: bool = False        # (f) one denoiser for [J; R] instead of the factorized pair
+    pc_last_frame_only: bool = False    # tab:supp_ablation: the point cloud encoder sees only the last frame
+    regression: bool = False            # non-generative baseline: same encoders, X regressed in one pass
+    # optimisation (subsec:exp_imple, sec:supp_exp_detail)
+    lr: float = 1e-4                    # AdamW learning rate, halved after two thirds of the epochs
+    weight_decay: float = 1e-4          # AdamW weight decay
+    batch_size: int = 32
+    epochs: int = 3                     # sized for a <= 15 min CPU run on the toy set; the paper uses 20-30
+
+    def __post_init__(self):
+        self.parents = tuple(int(p) for p in self.parents)
+        if len(self.parents) != self.J:
+            raise ValueError(f"parents has {len(self.parents)} entries but J={self.J}")
+        if self.generative not in ("dm", "cfm"):
+            raise ValueError(f"generative must be 'dm' or 'cfm', got {self.generative!r}")
+        if self.cfm_sampler not in ("literal", "euler"):
+            raise ValueError(f"cfm_sampler must be 'literal' or 'euler', got {self.cfm_sampler!r}")
+        if self.schedule not in ("cosine", "linear"):
+            raise ValueError(f"schedule must be 'cosine' or 'linear', got {self.schedule!r}")
+        if self.T < 2:
+            raise ValueError(f"T must be >= 2 (T point clouds and T-1 history poses), got {self.T}")
+        if self.no_global and self.no_local:
+            raise ValueError("no_global and no_local together leave no point cloud feature")
+        for name in ("d_model", "d_denoiser"):
+            if getattr(self, name) % self.n_head:
+                raise ValueError(f"{name}={getattr(self, name)} is not divisible by n_head={self.n_head}")
+
+
+# ----------------------------------------------------------------------------------------------------
+# Geometry: FPS, kNN, ball query, patches, 6D rotations
+
+def _check_cloud(points, name="points"):
+    if not torch.is_tensor(points) or points.dim() != 3 or points.shape[-1] != 3:
+        raise ValueError(f"{name} must be a (B, N, 3) tensor, got {tuple(getattr(points, 'shape', ()))}")
+    if not torch.isfinite(points).all():
+        raise ValueError(f"{name} contains NaN or inf values")
+
+
+def farthest_point_sample(points, n):
+    """Farthest point sampling (FPS, Eldar et al. 1997), as Point-BERT uses it in subsec:method_pc_enc.
+
+    Input: points (B, N, 3), n <= N. Return: LongTensor (B, n) of indices. Starts at index 0; each next
+    index is the point farthest from those already chosen, the first such index on ties.
+    """
+    _check_cloud(points)
+    B, N, _ = points.shape
+    if n > N:
+        raise ValueError(f"farthest_point_sample: asked for n={n} points from a cloud of N={N}")
+    pt = points.detach().permute(2, 0, 1).contiguous()                    # (3, B, N): cheap reductions
+    idx = torch.empty(B, n, dtype=torch.long, device=points.device)
+    dist = torch.full((B, N), float("inf"), dtype=points.dtype, device=points.device)
+    far = torch.zeros(B, 1, dtype=torch.long, device=points.device)
+    for k in range(n):
+        idx[:, k:k + 1] = far
+        centre = pt.gather(2, far[None].expand(3, B, 1))                  # (3, B, 1)
+        torch.minimum(dist, (pt - centre).square_().sum(0), out=dist)
+        far = _argmax_rows(dist)                                          # first maximal index on ties
+    return idx
+
+
+def _argmax_rows(x):
+    """argmax over the last dim of a (B, N) tensor, (B, 1); first index on ties. torch's CPU argmax is
+    about 10x slower than numpy's on these sizes, and FPS calls it n times."""
+    if x.device.type == "cpu":
+        return torch.from_numpy(x.numpy().argmax(1)[:, None])
+    return x.argmax(-1, keepdim=True)
+
+
+def square_distance(a, b):
+    """Exact pairwise squared distances. a (B, G, 3), b (B, N, 3) -> (B, G, N)."""
+    return (a[:, :, None, :] - b[:, None, :, :]).square().sum(-1)
+
+
+def knn(query, points, k):
+    """k nearest neighbours (Point-BERT patches, subsec:method_pc_enc).
+
+    Input: query (B, G, 3), points (B, N, 3), k <= N. Return: LongTensor (B, G, k), nearest first
+    (among equidistant points, e.g. duplicates, which one comes first is not specified).
+    """
+    _check_cloud(query, "query")
+    _check_cloud(points)
+    if k > points.shape[1]:
+        raise ValueError(f"knn: k={k} is larger than the cloud (N={points.shape[1]})")
+    return square_distance(query, points).topk(k, dim=-1, largest=False, sorted=True)[1]
+
+
+def ball_query(centres, points, radius, nsample):
+    """PointNet++ ball query (Qi et al. 2017b): the first `nsample` points (in index order) within `radius`
+    of each centre, padded by repeating the first one found. centres (B, G, 3), points (B, N, 3) ->
+    LongTensor (B, G, nsample). Centres must be points of the cloud, so each ball holds at least one point.
+    """
+    N = points.shape[1]
+    inside = square_distance(centres, points) <= radius * radius          # (B, G, N)
+    ar = torch.arange(N, device=points.device).expand_as(inside)
+    first = torch.where(inside, ar, N)                                     # index if inside, else N
+    idx = first.topk(min(nsample, N), dim=-1, largest=False, sorted=True)[0]  # (B, G, min(nsample, N))
+    if idx.shape[-1] < nsample:
+        idx = torch.cat([idx, idx.new_full((*idx.shape[:2], nsample - idx.shape[-1]), N)], -1)
+    return torch.where(idx == N, idx[..., :1], idx)
+
+
+def gather_points(points, idx):
+    """points (B, N, C), idx (B, ...) -> (B, ..., C)."""
+    B, C = points.shape[0], points.shape[-1]
+    flat = idx.reshape(B, -1)
+    return torch.gather(points, 1, flat[..., None].expand(-1, -1, C)).view(*idx.shape, C)
+
+
+def group_patches(points, G, M):
+    """Point-BERT patches (subsec:method_pc_enc): G centres by FPS and, for each, the centre and its M-1
+    nearest neighbours, expressed relative to the centre.
+
+    Input: points (B, N, 3). Return: patches (B, G, M, 3), centres (B, G, 3), centre indices (B, G).
+    """
+    centre_idx = farthest_point_sample(points, G)                          # (B, G)
+    centres = gather_points(points, centre_idx)                            # (B, G, 3)
+    patches = gather_points(points, knn(centres, points, M))               # (B, G, M, 3)
+    return patches - centres[:, :, None, :], centres, centre_idx
+
+
+def rotation_6d_to_matrix(x):
+    """6D -> rotation matrix (Zhou et al. 2019, used in subsec:method_preliminaries): the 6D vector holds
+    the first two columns of R; Gram-Schmidt makes them orthonormal, the cross product gives the third.
+    (..., 6) -> (..., 3, 3), always orthonormal with det +1."""
+    a1, a2 = x[..., :3], x[..., 3:]
+    b1 = F.normalize(a1, dim=-1)
+    b2 = F.normalize(a2 - (b1 * a2).sum(-1, keepdim=True) * b1, dim=-1)
+    b3 = torch.cross(b1, b2, dim=-1)
+    return torch.stack([b1, b2, b3], dim=-1)
+
+
+def matrix_to_rotation_6d(R):
+    """Rotation matrix -> 6D: its first two columns, [R[:, 0]; R[:, 1]]. (..., 3, 3) -> (..., 6)."""
+    return torch.cat([R[..., :, 0], R[..., :, 1]], dim=-1)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Building blocks
+
+def mlp(*widths, last_act=False):
+    """Linear layers with ReLU between them (and after the last one if last_act)."""
+    layers = []
+    for k, (a, b) in enumerate(zip(widths[:-1], widths[1:])):
+        layers.append(nn.Linear(a, b))
+        if k < len(widths) - 2 or last_act:
+            layers.append(nn.ReLU(inplace=True))
+    return nn.Sequential(*layers)
+
+
+def maxpool(x, dim):
+    """Max over one dim. max(dim) back-propagates to one index per output; amax's backward spreads over
+    ties and costs ~10x more on CPU, which made it most of a training step."""
+    return x.max(dim)[0]
+
+
+class AttnBlock(nn.Module):
+    """eq:attention as a pre-norm transformer block: Attn(f^Q(x), f^K(c), f^K(c)) + x, then an MLP + x.
+
+    The paper uses the same projection f^K for keys and values (eq:spatio_temporal_attn, eq:coordinate_attn),
+    so V = K here. c = x gives MHSA; c = F_px gives the denoisers' MHCA.
+    """
+
+    def __init__(self, d, n_head, d_ctx=None):
+        super().__init__()
+        self.n_head = n_head
+        self.ln_q, self.ln_c, self.ln_2 = nn.LayerNorm(d), nn.LayerNorm(d_ctx or d), nn.LayerNorm(d)
+        self.f_q, self.f_k = nn.Linear(d, d), nn.Linear(d_ctx or d, d)
+        self.proj = nn.Linear(d, d)
+        self.mlp = mlp(d, 2 * d, d)
+
+    def forward(self, x, ctx=None):                                       # x (B, L, d), ctx (B, S, d_ctx)
+        B, L, d = x.shape
+        h = self.ln_q(x)
+        c = self.ln_c(h if ctx is None else ctx)
+        q = self.f_q(h).view(B, L, self.n_head, -1).transpose(1, 2)        # (B, heads, L, d/heads)
+        k = self.f_k(c).view(B, c.shape[1], self.n_head, -1).transpose(1, 2)
+        a = F.scaled_dot_product_attention(q, k, k)                        # Softmax(QK^T / sqrt(d_k)) V, V=K
+        x = x + self.proj(a.transpose(1, 2).reshape(B, L, d))
+        return x + self.mlp(self.ln_2(x))
+
+
+# ----------------------------------------------------------------------------------------------------
+# Spatio-temporal point cloud encoder (subsec:method_pc_enc)
+
+class PointEncoder(nn.Module):
+    """P (B, T, N, 3) -> F_p^st (B, k_p).
+
+    F_local: mini-PointNet on each Point-BERT patch. F_global: PointNet++ single-scale grouping (one set
+    abstraction with a ball query around the patch centres, then a global set abstraction). eq:pc_feature
+    concatenates them, eq:spatio_temporal_attn applies temporal MHSA over the T frames of each patch, then
+    spatial MHSA over the G patches of each frame (ViViT's factorized encoder). Positional encodings: a
+    learned per-frame vector (aligned so the last frame is always the current one, which lets T1 < T run)
+    and an MLP of the patch centre. The paper leaves the pooling of the T x G tokens into the single vector
+    F_p^st open; we max-pool over all tokens (PointNet's symmetric function) and project to k_p.
+    """
+
+    def __init__(self, cfg):
+        super().__init__()
+        self.cfg = cfg
+        self.local1 = mlp(3, 32, 64, last_act=True)                       # mini-PointNet, per point
+        self.local2 = mlp(128, 64, last_act=True)                         # [point; patch max], per point
+        self.local3 = nn.Linear(64, cfg.k1)                               # after the max: per patch
+        self.sa1 = mlp(6, 32, 64, last_act=True)                          # PointNet++ SA: [xyz - centre; xyz]
+        self.sa2 = mlp(64 + 3, 128, cfg.k2)                               # global SA over the SA1 centres
+        k3 = (0 if cfg.no_local else cfg.k1) + (0 if cfg.no_global else cfg.k2)
+        self.proj = nn.Linear(k3, cfg.d_model)
+        self.pos_t = nn.Parameter(torch.zeros(cfg.T, cfg.d_model))
+        self.pos_s = mlp(3, cfg.d_model, cfg.d_model)
+        self.temporal = AttnBlock(cfg.d_model, cfg.n_head)
+        self.spatial = AttnBlock(cfg.d_model, cfg.n_head)
+        self.head = nn.Sequential(nn.LayerNorm(cfg.d_model), nn.Linear(cfg.d_model, cfg.k_p))
+
+    def forward(self, points):
+        cfg = self.cfg
+        B, T, N, _ = points.shape
+        G, M = min(cfg.G, N), cfg.M
+        flat = points.reshape(B * T, N, 3)
+        patches, centres, _ = group_patches(flat, G, M)                   # (BT, G, M, 3), (BT, G, 3)
+        feats = []
+        if not cfg.no_local:
+            h = self.local1(patches)                                      # (BT, G, M, 64)
+            h = torch.cat([h, maxpool(h, 2)[:, :, None].expand_as(h)], -1)  # (BT, G, M, 128)
+            feats.append(self.local3(maxpool(self.local2(h), 2)))             # F_local (BT, G, k1)
+        if not cfg.no_global:
+            ball = gather_points(flat, ball_query(centres, flat, cfg.sa_radius, cfg.sa_nsample))
+            h = torch.cat([ball - centres[:, :, None], ball], -1)         # (BT, G, nsample, 6)
+            h = torch.cat([maxpool(self.sa1(h), 2), centres], -1)             # (BT, G, 67)
+            f_global = maxpool(self.sa2(h), 1)                                # F_global (BT, k2)
+            feats.append(f_global[:, None].expand(-1, G, -1))             # Duplicate(F_global, G)
+        f_p = torch.cat(feats, -1).view(B, T, G, -1)                      # F_p (B, T, G, k3), eq:pc_feature
+        x = self.proj(f_p) + self.pos_s(centres).view(B, T, G, -1) + self.pos_t[cfg.T - T:, None]
+        if cfg.no_temporal_attn:                                          # ablation (c)
+            x = x.mean(1, keepdim=True)                                   # (B, 1, G, d)
+        else:
+            x = self.temporal(x.transpose(1, 2).reshape(B * G, T, -1))    # attention over T, per patch
+            x = x.view(B, G, T, -1).transpose(1, 2)                       # F_p^t (B, T, G, d)
+        T_ = x.shape[1]
+        if cfg.no_spatial_attn:                                           # ablation (d)
+            x = x.mean(2, keepdim=True)
+        else:
+            x = self.spatial(x.reshape(B * T_, G, -1)).view(B, T_, G, -1)  # attention over G, per frame
+        return self.head(maxpool(x.flatten(1, 2), 1))                              # F_p^st (B, k_p)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Joint-wise pose-point feature encoder (subsec:method_imu_enc)
+
+def spatial_partition(parents):
+    """ST-GCN's spatial partition strategy (Yan et al. 2018) on a kinematic tree: for each joint, subset 0
+    is the joint itself (root), 1 its neighbour nearer the body centre (centripetal: the parent), 2 its
+    neighbours farther from it (centrifugal: the children). The centre is the root joint, distances are
+    hops. Each subset is normalised as D^-1/2 A_k D^-1/2 with D the degree of the whole graph with self
+    loops. Returns (3, J, J) with A[k, i, j] the weight of joint j in joint i's subset k.
+    """
+    J = len(parents)
+    A = np.zeros((3, J, J))
+    A[0] = np.eye(J)
+    for j, p in enumerate(parents):
+        if p >= 0:
+            A[1, j, p] = 1.0                                              # parent: closer to the root
+            A[2, p, j] = 1.0                                              # child: farther from the root
+    d = A.sum((0, 2)) ** -0.5
+    return torch.tensor(d[None, :, None] * A * d[None, None, :], dtype=torch.float32)
+
+
+class STGCNBlock(nn.Module):
+    """One ST-GCN unit, channels last: spatial graph conv sum_k (A_k * M_k) X W_k with a learned edge
+    importance M, then a temporal conv (kernel 3 over frames), a residual and GELU."""
+
+    def __init__(self, A, c_in, c_out):
+        super().__init__()
+        self.register_buffer("A", A)
+        self.importance = nn.Parameter(torch.ones_like(A))
+        self.w = nn.Linear(c_in, 3 * c_out)
+        self.tcn = nn.Linear(3 * c_out, c_out)
+        self.ln = nn.LayerNorm(c_out)
+        self.res = nn.Identity() if c_in == c_out else nn.Linear(c_in, c_out)
+
+    def forward(self, x):                                                 # x (B, T, J, C_in)
+        B, T, J, _ = x.shape
+        h = self.w(x).view(B, T, J, 3, -1)                                # X W_k: (B, T, J, 3, C)
+        h = torch.einsum("kij,btjkc->btic", self.A * self.importance, h)  # (B, T, J, C)
+        h = F.relu(self.ln(h))
+        p = F.pad(h, (0, 0, 0, 0, 1, 1))                                  # zero frames at both ends
+        h = self.tcn(torch.cat([p[:, :-2], p[:, 1:-1], p[:, 2:]], -1))    # temporal conv, kernel 3
+        return F.relu(h + self.res(x))
+
+
+class PoseHistoryEncoder(nn.Module):
+    """eq:imu_feature: F_x = f^MLP(AvgPool(f^ST-GCN(X))). X (B, T-1, J, 9) -> F_x (B, J, k_x)."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        A = spatial_partition(cfg.parents)
+        w = cfg.gcn_width
+        self.blocks = nn.ModuleList(STGCNBlock(A, 9 if b == 0 else w, w) for b in range(cfg.gcn_blocks))
+        self.mlp = mlp(w, w, cfg.k_x)
+
+    def forward(self, history):
+        x = history
+        for block in self.blocks:
+            x = block(x)
+        return self.mlp(x.mean(1))                                        # AvgPool over time
+
+
+# ----------------------------------------------------------------------------------------------------
+# Factorized generative pose regressor (subsec:method_imu_reg)
+
+def embeddings(i, J):
+    """eq:embedding, exactly as written: e_i = Duplicate([i; sin i; cos i], J), e_J = [j; sin j; cos j].
+    i (B,) -> (B, J, 6) = [e_i; e_J]."""
+    i = i.float()
+    j = torch.arange(J, dtype=torch.float32, device=i.device)
+    e_i = torch.stack([i, i.sin(), i.cos()], -1)[:, None].expand(-1, J, -1)   # (B, J, 3)
+    e_J = torch.stack([j, j.sin(), j.cos()], -1).expand(i.shape[0], -1, -1)   # (B, J, 3)
+    return torch.cat([e_i, e_J], -1)
+
+
+class Denoiser(nn.Module):
+    """eq:coordinate_attn / eq:rotation_attn: f^W(Attn(Q, K, V)) with Q = f^Q([x_noisy; e_i; e_J]) and
+    K = V = f^K(context). The rotation denoiser adds the noisy input back (its residual); the context is
+    F_px for coordinates and [J_pred; F_px] for rotations. The paper omits the transformer's positional
+    encodings from its notation (subsec:method_pc_enc); here a learned per-joint vector is added to both
+    the queries and the keys, so that joint j's query finds joint j's feature without having to learn it
+    from e_J alone."""
+
+    def __init__(self, cfg, d_x, d_ctx, residual):
+        super().__init__()
+        d = cfg.d_denoiser
+        self.residual = residual
+        self.f_q = mlp(d_x + 6, d, d)
+        self.f_k = mlp(d_ctx, d, d)
+        self.pos = nn.Parameter(torch.randn(cfg.J, d))
+        self.blocks = nn.ModuleList(AttnBlock(d, cfg.n_head) for _ in range(cfg.denoiser_blocks))
+        self.f_w = nn.Sequential(nn.LayerNorm(d), mlp(d, d, d_x))
+
+    def forward(self, x_noisy, ctx, e):                                   # (B, J, d_x), (B, J, d_ctx), (B, J, 6)
+        h, c = self.f_q(torch.cat([x_noisy, e], -1)) + self.pos, self.f_k(ctx) + self.pos
+        for block in self.blocks:
+            h = block(h, c)
+        out = self.f_w(h)
+        return x_noisy + out if self.residual else out
+
+
+# ----------------------------------------------------------------------------------------------------
+# Generative processes: DM (eq:diffusion_perturb, eq:dm_inference_perturb_*) and OT-CFM
+
+def ddpm_schedule(I, kind="cosine"):
+    """abar_i for i = 0..I (eq:diffusion_perturb). The paper calls {beta_i} "decreasing", but with I = 20
+    the usual linear 1e-4..0.02 schedule leaves abar_I ~ 0.8, nowhere near noise; so the default is the
+    cosine schedule of Nichol & Dhariwal (betas clipped at 0.999), whose abar_I ~ 0 (<= 0.01 is required
+    for sampling to start from N(0, I)). "linear" keeps the standard one for comparison. Index 0 is the
+    clean pose: abar_0 = 1, so the last step of the sampler returns x0_pred. Computed in float64.
+    Returns a float64 tensor (I+1,)."""
+    if kind == "cosine":
+        s = 0.008
+        f = torch.cos((torch.arange(I + 1, dtype=torch.float64) / I + s) / (1 + s) * math.pi / 2) ** 2
+        betas = (1 - f[1:] / f[:-1]).clamp(max=0.999)
+    else:
+        betas = torch.linspace(1e-4, 0.02, I, dtype=torch.float64)
+    return torch.cat([torch.ones(1, dtype=torch.float64), torch.cumprod(1 - betas, 0)])
+
+
+def dm_perturb(x0, abar_i, eps):
+    """eq:diffusion_perturb: x_i = sqrt(abar_i) x0 + sqrt(1 - abar_i) eps. abar_i broadcasts against x0."""
+    return abar_i.sqrt() * x0 + (1 - abar_i).sqrt() * eps
+
+
+def ddim_step(x_i, x0_pred, abar_i, abar_prev, eta, noise):
+    """eq:dm_inference_perturb_coord / _rotation (DDIM, Song et al. 2021), for any tensor shape:
+        eps_i  = (x_i - sqrt(abar_i) x0_pred) / sqrt(1 - abar_i)
+        sigma  = eta * sqrt((1 - abar_prev)(abar_prev - abar_i) / (abar_prev (1 - abar_i)))
+        x_prev = sqrt(abar_prev) x0_pred + sqrt(1 - abar_prev - sigma^2) eps_i + sigma * noise
+    eta = 1 is the sigma_t the paper writes; eta = 0 is deterministic DDIM. abar_* are floats or tensors."""
+    abar_i, abar_prev = torch.as_tensor(abar_i, dtype=x_i.dtype), torch.as_tensor(abar_prev, dtype=x_i.dtype)
+    eps_i = (x_i - abar_i.sqrt() * x0_pred) / (1 - abar_i).sqrt()
+    sigma = eta * ((1 - abar_prev) * (abar_prev - abar_i) / (abar_prev * (1 - abar_i))).clamp(min=0).sqrt()
+    return abar_prev.sqrt() * x0_pred + (1 - abar_prev - sigma ** 2).clamp(min=0).sqrt() * eps_i + sigma * noise
+
+
+def _hungarian(C):
+    """Exact min-cost assignment of a square cost matrix (the O(n^3) shortest augmenting path method with
+    potentials, Kuhn-Munkres / Jonker-Volgenant style). Returns row_of_col (n,): the row matched to each
+    column. The inner scans are vectorised over columns."""
+    n = C.shape[0]
+    u, v = np.zeros(n + 1), np.zeros(n + 1)
+    p = np.zeros(n + 1, dtype=np.int64)                                   # p[j]: row (1-based) on column j
+    way = np.zeros(n + 1, dtype=np.int64)
+    for i in range(1, n + 1):
+        p[0], j0 = i, 0
+        minv = np.full(n + 1, np.inf)
+        used = np.zeros(n + 1, dtype=bool)
+        while True:
+            used[j0] = True
+            i0 = p[j0]
+            free = ~used[1:]
+            cur = C[i0 - 1] - u[i0] - v[1:]
+            better = free & (cur < minv[1:])
+            minv[1:][better] = cur[better]
+            way[1:][better] = j0
+            cand = np.where(free, minv[1:], np.inf)
+            j1 = int(cand.argmin()) + 1
+            delta = cand[j1 - 1]
+            u[p[used]] += delta
+            v[used] -= delta
+            minv[1:][free] -= delta
+            j0 = j1
+            if p[j0] == 0:
+                break
+        while j0:                                                         # augment along the path
+            j1 = way[j0]
+            p[j0] = p[j1]
+            j0 = j1
+    return p[1:] - 1
+
+
+def ot_pair(x0, x1):
+    """The 2-Wasserstein minibatch OT plan pi of the OT-CFM perturbation (Tong et al. 2023): with uniform
+    weights and equal batch sizes the exact plan is a permutation. x0 (B, D), x1 (B, D) -> LongTensor p
+    (B,) such that pairing x0[p[k]] with x1[k] minimises sum_k ||x0[p[k]] - x1[k]||^2, exactly."""
+    if x0.dim() != 2 or x0.shape != x1.shape:
+        raise ValueError(f"ot_pair needs two (B, D) tensors of one shape, got {tuple(x0.shape)}, {tuple(x1.shape)}")
+    C = square_distance(x0[None].double(), x1[None].double())[0]           # (B, B): rows x0, columns x1
+    return torch.from_numpy(_hungarian(C.cpu().numpy())).to(x0.device)
+
+
+def cfm_perturb(z0, z1, t, sigma, eps):
+    """OT-CFM perturbation (the unlabelled equation under "Noise perturbation mechanism"):
+    x_i = (i/I) Z_I + (1 - i/I) Z_0 + sigma eps, with t = i/I, Z_0 the (OT-paired) noise, Z_I the pose."""
+    return t * z1 + (1 - t) * z0 + sigma * eps
+
+
+def smooth_l1(pred, target, tau=0.01):
+    """eq:smooth_l1 (subsec:method_train_inference): 50 d^2 if d < tau else d - 0.005, d = |pred - target|,
+    elementwise. With tau = 0.01 this is torch's smooth_l1_loss with beta = 0.01 (0.5 d^2 / beta)."""
+    d = (pred - target).abs()
+    return torch.where(d < tau, 0.5 * d * d / tau, d - 0.5 * tau)
+
+
+def pose_loss(pred, target):
+    """eq:loss_fn: L = (1/J) SmoothL1(X_pred, X_gt), summed over each pose's J x 9 values, divided by J,
+    averaged over the batch. pred, target (B, J, 9) -> scalar."""
+    return smooth_l1(pred, target).sum((-2, -1)).mean() / pred.shape[-2]
+
+
+# ----------------------------------------------------------------------------------------------------
+# Metrics (subsec:exp_quan)
+
+def mpjpe(pred_joints, gt_joints):
+    """Mean per-joint position error of root-relative coordinates, in millimetres (inputs in metres)."""
+    return float((pred_joints - gt_joints).norm(dim=-1).mean() * 1000)
+
+
+def geodesic_angle(pred_6d, gt_6d):
+    """Per-joint geodesic angle (radians) between the rotations of two 6D tensors (..., 6) -> (...)."""
+    R = rotation_6d_to_matrix(pred_6d).transpose(-1, -2) @ rotation_6d_to_matrix(gt_6d)
+    cos = (R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
+    return cos.clamp(-1, 1).acos()
+
+
+def angular_error(pred_6d, gt_6d):
+    """Mean geodesic angle between predicted and ground-truth joint rotations, in degrees."""
+    return float(geodesic_angle(pred_6d, gt_6d).mean() * 180 / math.pi)
+
+
+# ----------------------------------------------------------------------------------------------------
+# The model
+
+class Point2Pose(nn.Module):
+    """Point2Pose (sec:method): encode(P, X) -> F_px, denoise(X_noisy, F_px, i) -> X_pred, loss, sample."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        self.cfg = cfg
+        self.point_encoder = PointEncoder(cfg)
+        self.history_encoder = None if cfg.no_pose_point else PoseHistoryEncoder(cfg)
+        k_px = cfg.k_p + (0 if cfg.no_pose_point else cfg.k_x)
+        if cfg.joint_denoiser:                                            # ablation (f)
+            self.denoiser_X = Denoiser(cfg, 9, k_px, residual=False)
+        else:
+            self.denoiser_J = Denoiser(cfg, 3, k_px, residual=False)      # eq:coordinate_attn
+            self.denoiser_R = Denoiser(cfg, 6, 3 + k_px, residual=True)   # eq:rotation_attn
+        self.register_buffer("abar", ddpm_schedule(cfg.I, cfg.schedule).float())
+
+    def check_inputs(self, points, history, target=None):
+        """Clear errors for bad input, before anything deep in torch can fail on it."""
+        cfg = self.cfg
+        if not torch.is_tensor(points) or points.dim() != 4 or points.shape[-1] != 3:
+            raise ValueError(f"points must be (B, T, N, 3), got {tuple(getattr(points, 'shape', ()))}")
+        B, T, N, _ = points.shape
+        if not 2 <= T <= cfg.T:
+            raise ValueError(f"points has T={T} frames; this model takes 2 <= T <= {cfg.T} (its training T)")
+        if N < cfg.M:
+            raise ValueError(f"points has N={N} points per frame, fewer than the patch size M={cfg.M}")
+        shape = (B, T - 1, cfg.J, 9)
+        if not torch.is_tensor(history) or tuple(history.shape) != shape:
+            raise ValueError(f"history must be (B, T-1, J, 9) = {shape}, got {tuple(getattr(history, 'shape', ()))}")
+        if target is not None and (not torch.is_tensor(target) or tuple(target.shape) != (B, cfg.J, 9)):
+            raise ValueError(f"target must be (B, J, 9) = {(B, cfg.J, 9)}, got {tuple(getattr(target, 'shape', ()))}")
+        for name, x in (("points", points), ("history", history), ("target", target)):
+            if x is not None and not torch.isfinite(x).all():
+                raise ValueError(f"{name} contains NaN or inf values")
+
+    def encode(self, points, history):
+        """eq:pc_imu_feature: F_px = [F_x; Duplicate(F_p^st, J)]. (B, T, N, 3), (B, T-1, J, 9) -> (B, J, k_px).
+        Ablation (e) drops F_x: F_px = Duplicate(F_p^st, J)."""
+        if self.cfg.pc_last_frame_only:                                   # tab:supp_ablation
+            points = points[:, -1:]
+        f_p = self.point_encoder(points)[:, None].expand(-1, self.cfg.J, -1)   # (B, J, k_p)
+        if self.history_encoder is None:
+            return f_p
+        return torch.cat([self.history_encoder(history), f_p], -1)
+
+    def denoise(self, x_noisy, f_px, i):
+        """eq:denoising_coord_rotation, eq:denoising_overview: J_pred = f_J(J_noisy, F_px, e_i, e_J), then
+        R_pred = R_noisy + f_R(R_noisy, J_pred, F_px, e_i, e_J); X_pred = [J_pred; R_pred].
+        x_noisy (B, J, 9), f_px (B, J, k_px), i a number or (B,) -> (B, J, 9)."""
+        i = torch.as_tensor(i, device=x_noisy.device).expand(x_noisy.shape[0])
+        e = embeddings(i, self.cfg.J)                                     # (B, J, 6)
+        if self.cfg.joint_denoiser:
+            return self.denoiser_X(x_noisy, f_px, e)
+        j_pred = self.denoiser_J(x_noisy[..., :3], f_px, e)
+        r_pred = self.denoiser_R(x_noisy[..., 3:], torch.cat([j_pred, f_px], -1), e)
+        return torch.cat([j_pred, r_pred], -1)
+
+    def _groups(self):
+        """The factorized perturbation treats J and R apart (subsubsec:method_noise_perturbation)."""
+        return [slice(0, 9)] if self.cfg.joint_denoiser else [slice(0, 3), slice(3, 9)]
+
+    def _ot_noise(self, x1, generator):
+        """Noise OT-paired with x1 (B, J, 9), separately for J and R: the Z_0 of pi(eps, X)."""
+        eps = torch.randn(x1.shape, generator=generator, device=x1.device)
+        z0 = torch.empty_like(x1)
+        for g in self._groups():
+            p = ot_pair(eps[..., g].flatten(1), x1[..., g].flatten(1))
+            z0[..., g] = eps[p][..., g]
+        return z0
+
+    def perturb(self, x_gt, i, generator=None):
+        """Perturb_DM (eq:diffusion_perturb) or Perturb_OT-CFM of x_gt (B, J, 9) at levels i (B,)."""
+        eps = torch.randn(x_gt.shape, generator=generator, device=x_gt.device)
+        if self.cfg.generative == "dm":
+            return dm_perturb(x_gt, self.abar[i].view(-1, 1, 1), eps)
+        t = (i.float() / self.cfg.I).view(-1, 1, 1)
+        return cfm_perturb(self._ot_noise(x_gt, generator), x_gt, t, self.cfg.sigma, eps)
+
+    def loss(self, points, history, target, generator=None):
+        """alg:algorithm_train: F_px, then i ~ Uniform, X_i = Perturb(X_gt, i), X_pred_i = denoise, eq:loss_fn.
+
+        The paper draws i uniformly from [0, I]. By default we draw the levels the sampler visits: DM
+        i in {1..I} (i = 0 is the clean pose, abar_0 = 1), OT-CFM i in {0..I-1} (i = I is the pose itself);
+        train_i_closed=True draws from all of {0..I}. Returns a scalar."""
+        cfg = self.cfg
+        self.check_inputs(points, history, target)
+        f_px = self.encode(points, history)
+        B = target.shape[0]
+        if cfg.regression:
+            return pose_loss(self.denoise(torch.zeros_like(target), f_px, 0), target)
+        lo, hi = (0, cfg.I + 1) if cfg.train_i_closed else ((1, cfg.I + 1) if cfg.generative == "dm" else (0, cfg.I))
+        i = torch.randint(lo, hi, (B,), generator=generator, device=target.device)
+        return pose_loss(self.denoise(self.perturb(target, i, generator), f_px, i), target)
+
+    @torch.no_grad()
+    def sample(self, points, history, method=None, generator=None, steps=None, f_px=None):
+        """alg:algorithm_inference (DM) / eq:cfm_inference_perturb (OT-CFM): X_pred (B, J, 9) from noise.
+
+        DM: X_I ~ N(0, I); for i = I..1 (or a DDIM subsequence of `steps` levels) X_pred_i = denoise(X_i),
+        X_{i-1} = ddim_step(...); returns X_pred at the last step. The algorithm runs the J chain to the end
+        and then the R chain; the J chain never reads R, so running them side by side is the same.
+        OT-CFM: X_0 ~ N(0, I); for i = 0..I-1, X_pred_i = denoise(X_i) and
+        "literal": X_{i+1} = Perturb_OT-CFM(X_pred_i, i+1), fresh noise OT-paired with X_pred_i;
+        "euler":   X_{i+1} = X_i + (1/I)(X_pred_i - X_i) / (1 - i/I), the ODE step with the noise kept.
+        Returns X_pred of the last level, i = I - I/steps (one denoiser call per level)."""
+        cfg = self.cfg
+        method = method or cfg.generative
+        steps = steps or cfg.I
+        if method not in ("dm", "cfm"):
+            raise ValueError(f"method must be 'dm' or 'cfm', got {method!r}")
+        if not 1 <= steps <= cfg.I:
+            raise ValueError(f"steps must be in [1, I={cfg.I}], got {steps}")
+        if f_px is None:
+            self.check_inputs(points, history)
+            f_px = self.encode(points, history)
+        B, dev = f_px.shape[0], f_px.device
+        shape = (B, cfg.J, 9)
+        if cfg.regression:
+            return self.denoise(torch.zeros(shape, device=dev), f_px, 0)
+        x = torch.randn(shape, generator=generator, device=dev)
+        if method == "dm":
+            levels = torch.linspace(cfg.I, 0, steps + 1).round().long().tolist()
+            for i, i_prev in zip(levels[:-1], levels[1:]):
+                x0_pred = self.denoise(x, f_px, i)
+                noise = torch.randn(shape, generator=generator, device=dev) if cfg.eta else 0.0
+                x = ddim_step(x, x0_pred, self.abar[i], self.abar[i_prev], cfg.eta, noise)
+            return x
+        levels = [k * cfg.I / steps for k in range(steps)] + [cfg.I]
+        for i, i_next in zip(levels[:-1], levels[1:]):
+            x1_pred = self.denoise(x, f_px, i)
+            if i_next == cfg.I:
+                return x1_pred
+            t, t_next = i / cfg.I, i_next / cfg.I
+            if cfg.cfm_sampler == "euler":
+                x = x + (t_next - t) * (x1_pred - x) / (1 - t)
+            else:
+                eps = torch.randn(shape, generator=generator, device=dev)
+                x = cfm_perturb(self._ot_noise(x1_pred, generator), x1_pred, t_next, cfg.sigma, eps)
