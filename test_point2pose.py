@@ -13,7 +13,7 @@ from point2pose import (
     rotation_6d_to_matrix, smooth_l1, spatial_partition, SMPL_PARENTS,
 )
 
-torch.set_num_threads(min(2, torch.get_num_threads()))
+torch.set_num_threads(1)  # 2 threads on 2 shared cores are many times slower than 1
 
 # A small model for the tests that train; the widths are the only difference from the defaults.
 SMALL = dict(G=16, M=8, k1=32, k2=32, d_model=64, k_p=64, gcn_width=32, k_x=32, d_denoiser=64)
@@ -287,8 +287,8 @@ def test_ablation_e_ignores_the_pose_history():
     assert torch.equal(model.encode(P, H), model.encode(P, torch.randn_like(H)))
 
 
-def test_rotation_denoiser_is_residual_on_the_noisy_rotations():
-    model = Point2Pose(Point2PoseConfig(**SMALL))
+def test_rotation_denoiser_residual_flag_adds_the_noisy_rotations():
+    model = Point2Pose(Point2PoseConfig(rotation_residual=True, **SMALL))
     for p in model.denoiser_R.f_w.parameters():
         torch.nn.init.zeros_(p)
     P, H, X = batch(2, 4, 64)
@@ -336,18 +336,21 @@ def test_same_seed_same_samples_different_seed_different_samples():
 
 
 def overfit(generative, steps=300):
+    """One fixed batch of 8 whose current pose follows from its history (constant velocity), default
+    widths; AdamW at 2e-3, dropped 10x for the last third of the steps (the paper halves its rate)."""
     torch.manual_seed(0)
-    cfg = Point2PoseConfig(generative=generative, **SMALL)
-    model = Point2Pose(cfg)
+    model = Point2Pose(Point2PoseConfig(generative=generative))
     g = torch.Generator().manual_seed(3)
     P = torch.randn(8, 4, 64, 3, generator=g) * 0.3
     J = torch.randn(8, 24, 3, generator=g) * 0.3
-    R = matrix_to_rotation_6d(rotation_6d_to_matrix(torch.randn(8, 24, 6, generator=g)))
-    X = torch.cat([J, R], -1)
-    H = X[:, None].repeat(1, 3, 1, 1) + 0.05 * torch.randn(8, 3, 24, 9, generator=g)
+    R = matrix_to_rotation_6d(rotation_6d_to_matrix(torch.tensor([1.0, 0, 0, 0, 1, 0]) + 0.3 * torch.randn(8, 24, 6, generator=g)))
+    X = torch.cat([J, R], -1)                                                  # (8, 24, 9)
+    H = X[:, None] - torch.arange(3, 0, -1.0).view(1, 3, 1, 1) * 0.02 * torch.randn(8, 1, 24, 9, generator=g)
     opt = torch.optim.AdamW(model.parameters(), lr=2e-3, weight_decay=0.0)
     losses = []
-    for _ in range(steps):
+    for step in range(steps):
+        if step == 2 * steps // 3:
+            opt.param_groups[0]["lr"] = 2e-4
         loss = model.loss(P, H, X, generator=g)
         opt.zero_grad()
         loss.backward()

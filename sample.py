@@ -1,0 +1,502 @@
+"""
+Evaluate a Point2Pose checkpoint on the held-out subjects (11-12): MPJPE (mm) and angular error (deg),
+overall and per action, beside two trivial baselines on the same frames (repeat the last history
+frame; constant-velocity extrapolation 2 x_{t-1} - x_{t-2}), so the reader sees what the cloud adds.
+
+    python sample.py --ckpt out/best.pt                                  # GT history (tab:cmp_baselines)
+    python sample.py --ckpt out/best.pt --history ar --infer-frames 3    # own predictions (tab:cmp_baselines_ar)
+    python sample.py --ckpt out/best.pt --history ar --init noise        # no initial pose (tab:cmp_lack_prior)
+    python sample.py --ckpt out/best.pt --points 32                      # novel sensor (tab:cmp_novel_sensor)
+    python sample.py --ckpt out/best.pt --noise 0.01                     # noisy clouds (tab:cmp_noisy)
+    python sample.py --ckpt out/best.pt --tables                         # all one-checkpoint tables
+    python sample.py --table ablation --tables-from runs/abl_*/best.pt   # tab:ablation from several checkpoints
+    python sample.py --ckpt out/best.pt --plot pred.png --gif seq.gif --json metrics.json
+    python sample.py --bench [--ckpt out/best.pt]                        # streaming fps, DM and OT-CFM
+
+--history ar runs every test sequence autoregressively from its first T-1 ground-truth poses (or from
+N(0, I) noise with --init noise); the baselines run from the same initial frames, and the drift line
+compares each sequence's mean error over its last 30 predicted frames with its first 30.
+The checkpoint is read with torch.load(weights_only=True); --ckpt is required except with --bench
+(an untrained default model, timing only) and --tables-from.
+"""
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from collections import deque
+
+import torch
+
+import data
+from point2pose import Point2Pose, Point2PoseConfig, angular_error, farthest_point_sample, mpjpe
+from train import CheckpointError, load_checkpoint, make_dataset, resolve_device
+
+NAMES = {"dm": "Point2Pose_DM", "cfm": "Point2Pose_OT-CFM"}
+ABLATIONS = (("no_global", "(a) w/o global feature"), ("no_local", "(b) w/o local feature"),
+             ("no_temporal_attn", "(c) w/o temporal attention"), ("no_spatial_attn", "(d) w/o spatial attention"),
+             ("no_pose_point", "(e) w/o pose-point feature encoder"), ("joint_denoiser", "(f) w/o factorized denoiser"),
+             ("pc_last_frame_only", "only T=1 for PC encoder"), ("regression", "regression (no generative process)"))
+
+
+def die(msg):
+    print(f"error: {msg}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+class Progress:
+    """A carriage-return progress line with rate and ETA, at most once a second."""
+
+    def __init__(self, label, total):
+        self.label, self.total, self.t0 = label, total, time.time()
+        self.last = self.t0  # the first line after a second: quick runs print nothing
+
+    def __call__(self, done, unit="frames"):
+        now = time.time()
+        if now - self.last < 1.0 and (done < self.total or self.last == self.t0):
+            return
+        self.last, el = now, now - self.t0
+        rate = done / max(el, 1e-9)
+        eta = (self.total - done) / max(rate, 1e-9)
+        print(f"\r  {self.label}: {done}/{self.total} {unit}, {rate:.0f} {unit}/s, ETA {eta:.0f}s   ",
+              end="" if done < self.total else "\n", file=sys.stderr, flush=True)
+
+
+# -----------------------------------------------------------------------------
+# test sequences and the evaluation protocols
+
+
+def load_sequences(ds, noise=0.0, seed=0, max_seqs=None):
+    """Whole held-out sequences: points (F, N, 3) centred per frame (+ N(0, noise^2) per coordinate), pose (F, J, 9)."""
+    ks = list(range(ds.num_sequences))
+    if max_seqs and max_seqs < len(ks):  # evenly spread, so every action keeps a few sequences
+        ks = sorted({round(v) for v in torch.linspace(0, len(ks) - 1, max_seqs).tolist()})
+    g = torch.Generator().manual_seed(seed)
+    seqs = []
+    for k in ks:
+        s = ds.sequence(k)
+        points = torch.as_tensor(s["points"]).float()  # (F, N, 3)
+        if noise > 0:
+            points = points + noise * torch.randn(points.shape, generator=g)
+        seqs.append({"k": k, "points": points, "pose": torch.as_tensor(s["pose"]).float(),
+                     "action": s["action"], "name": s.get("name", str(k)),
+                     **{key: torch.as_tensor(s[key]).float() for key in ("center", "root") if key in s}})
+    return seqs
+
+
+@torch.no_grad()
+def evaluate(model, seqs, history="gt", init="gt", T1=None, steps=None, method=None, seed=0, chunk=256,
+             device="cpu", label="eval"):
+    """Predict every frame t >= T-1 of every sequence; the first T-1 frames are the initial history.
+
+    history "gt": window t sees points[t-T1+1..t] and ground-truth poses[t-T1+1..t-1] (tab:cmp_baselines).
+    history "ar": the poses are the model's own earlier predictions, all sequences advanced together
+    frame by frame (tab:cmp_baselines_ar). T1 <= T is the inference window ("T=4 -> T=3"); the same
+    frames are evaluated for every T1. Returns a dict of (E, J, 9) pred / gt / baselines and (E,) seq, t.
+    """
+    T = model.cfg.T
+    T1 = T1 or T
+    g = torch.Generator(device).manual_seed(seed)
+    g_init = torch.Generator().manual_seed(seed + 1)
+    out = {k: [] for k in ("gt", "repeat_last", "const_vel", "seq", "t")}
+    for si, s in enumerate(seqs):  # baselines: with gt history they read the true previous frames;
+        pose = s["pose"]           # in ar mode they extrapolate from the same initial frames (iterating
+        F = len(pose)              # 2x_{t-1} - x_{t-2} from x_{T-3}, x_{T-2} is the straight line below)
+        if F < T:
+            continue
+        s["hist"] = pose.clone()
+        if init == "noise" and history == "ar":
+            s["hist"][:T - 1] = torch.randn((T - 1, *pose.shape[1:]), generator=g_init)
+        t = torch.arange(T - 1, F)
+        if history == "gt":
+            out["repeat_last"].append(pose[t - 1])
+            out["const_vel"].append(2 * pose[t - 1] - pose[(t - 2).clamp(min=0)])  # T = 2: no velocity at t = 1
+        else:
+            x0, x1 = s["hist"][max(T - 3, 0)], s["hist"][T - 2]  # T = 2: one initial frame, zero velocity
+            out["repeat_last"].append(x1.expand(len(t), *x1.shape))
+            out["const_vel"].append(x1 + (t - (T - 2)).float().view(-1, 1, 1) * (x1 - x0))
+        out["gt"].append(pose[t])
+        out["seq"].append(torch.full((len(t),), si))
+        out["t"].append(t)
+
+    def predict(windows):  # windows: list of (sequence, t); returns (len, J, 9)
+        P = torch.stack([s["points"][t - T1 + 1:t + 1] for s, t in windows]).to(device)  # (B, T1, N, 3)
+        X = torch.stack([s["hist"][t - T1 + 1:t] for s, t in windows]).to(device)        # (B, T1-1, J, 9)
+        return model.sample(P, X, method=method, generator=g, steps=steps).cpu()
+
+    model.eval()
+    valid = [s for s in seqs if "hist" in s]
+    if history == "gt":
+        windows = [(s, t) for s in valid for t in range(T - 1, len(s["pose"]))]
+        progress, preds = Progress(label, len(windows)), []
+        for a in range(0, len(windows), chunk):
+            preds.append(predict(windows[a:a + chunk]))
+            progress(min(a + chunk, len(windows)))
+        pred = torch.cat(preds)
+    else:
+        F_max = max(len(s["pose"]) for s in valid)
+        progress, done = Progress(label, sum(len(s["pose"]) - T + 1 for s in valid)), 0
+        for t in range(T - 1, F_max):
+            active = [s for s in valid if len(s["pose"]) > t]
+            for a in range(0, len(active), chunk):
+                batch = active[a:a + chunk]
+                x = predict([(s, t) for s in batch])
+                for s, xs in zip(batch, x):
+                    s["hist"][t] = xs  # push the prediction into the history
+            done += len(active)
+            progress(done)
+        pred = torch.cat([s["hist"][T - 1:] for s in valid])
+    for s in valid:
+        del s["hist"]
+    res = {k: torch.cat(v) for k, v in out.items()}
+    res["pred"] = pred
+    return res
+
+
+def metrics(p, gt):
+    return {"mpjpe": mpjpe(p[..., :3], gt[..., :3]), "angular": angular_error(p[..., 3:], gt[..., 3:])}
+
+
+def summarize(res, seqs, history):
+    """Overall and per-action numbers for the model and both baselines; for ar, the drift of each sequence."""
+    gt, seq = res["gt"], res["seq"]
+    out = {"frames": len(gt), "sequences": len(seq.unique()),
+           "overall": {m: metrics(res[m], gt) for m in ("pred", "repeat_last", "const_vel")}, "per_action": {}}
+    actions = [seqs[i]["action"] for i in seq.tolist()]
+    for a in sorted(set(actions)):
+        mask = torch.tensor([x == a for x in actions])
+        out["per_action"][a] = {m: metrics(res[m][mask], gt[mask]) for m in ("pred", "repeat_last", "const_vel")}
+    if history == "ar":  # the mean over the first 30 and the last 30 predicted frames of each sequence
+        first, last = [], []
+        for i in seq.unique().tolist():
+            m = seq == i  # frames of a sequence are stored in time order
+            first.append(mpjpe(res["pred"][m][:30, :, :3], gt[m][:30, :, :3]))
+            last.append(mpjpe(res["pred"][m][-30:, :, :3], gt[m][-30:, :, :3]))
+        ratios = [b / max(a, 1e-9) for a, b in zip(first, last)]
+        out["drift"] = {"first30_mpjpe": sum(first) / len(first), "last30_mpjpe": sum(last) / len(last),
+                        "ratio": sum(last) / max(sum(first), 1e-9), "worst_sequence_ratio": max(ratios),
+                        "shortest_sequence_frames": min(int((seq == i).sum()) for i in seq.unique().tolist())}
+    return out
+
+
+def print_summary(s, name, desc):
+    print(f"{name} on {desc}: {s['sequences']} sequences, {s['frames']} frames")
+    rows = (("pred", name), ("repeat_last", "repeat last frame"), ("const_vel", "constant velocity"))
+    print(f"  {'method':<28}{'MPJPE (mm)':>12}{'Ang. Err (deg)':>16}")
+    for key, label in rows:
+        print(f"  {label:<28}{s['overall'][key]['mpjpe']:>12.2f}{s['overall'][key]['angular']:>16.2f}")
+    print(f"  per action (MPJPE mm / Ang. Err deg):  {'model':>15}{'repeat last':>17}{'const. vel.':>17}")
+    for a, v in s["per_action"].items():
+        cells = "".join(f"{v[k]['mpjpe']:>10.1f} /{v[k]['angular']:>5.1f}" for k, _ in rows)
+        print(f"    {a:<36}{cells}")
+    if "drift" in s:
+        d = s["drift"]
+        print(f"  drift: mean MPJPE over the first 30 predicted frames {d['first30_mpjpe']:.1f} mm, over the last 30 "
+              f"{d['last30_mpjpe']:.1f} mm, ratio {d['ratio']:.2f} (worst sequence {d['worst_sequence_ratio']:.2f})"
+              + (f"; the two spans overlap: the shortest sequence has {d['shortest_sequence_frames']} predicted frames"
+                 if d["shortest_sequence_frames"] < 60 else ""))
+
+
+# -----------------------------------------------------------------------------
+# the paper's tables on the toy data
+
+
+def print_table(title, columns, rows):
+    """rows: list of (label, [values]); None values print as '-'."""
+    width = max([len(r[0]) for r in rows] + [24]) + 2
+    print(f"\n{title}\n  {'Method':<{width}}" + "".join(f"{c:>14}" for c in columns))
+    for label, vals in rows:
+        print(f"  {label:<{width}}" + "".join(f"{'-':>14}" if v is None else f"{v:>14.2f}" for v in vals))
+
+
+class Evaluator:
+    """Runs (and caches) one protocol at a time for one checkpoint: history, init, T1, N, noise."""
+
+    def __init__(self, model, cfg, run, args, device):
+        self.model, self.cfg, self.run, self.args, self.device = model, cfg, run, args, device
+        self.datasets, self.cache = {}, {}
+        self.method = args.method or cfg.generative
+
+    def __call__(self, history="gt", init="gt", T1=None, N=None, noise=0.0):
+        T1, N = T1 or self.cfg.T, N or self.cfg.N
+        key = (history, init, T1, N, noise)
+        if key not in self.cache:
+            if N not in self.datasets:
+                self.datasets[N] = make_dataset(self.args.dataset or self.run.get("dataset", "toy"), "test", self.cfg.T, N,
+                                                size=self.args.data_size or self.run.get("data_size", "default"),
+                                                views=self.run.get("views", 1), seed=self.run.get("seed", 0),
+                                                root=self.args.data_root)
+            seqs = load_sequences(self.datasets[N], noise, self.args.seed, self.args.max_seqs)
+            label = f"{history} history, init {init}, T={self.cfg.T}->{T1}, N={N}, noise {noise:g}"
+            res = evaluate(self.model, seqs, history, init, T1, self.args.steps, self.method, self.args.seed,
+                           device=self.device, label=label)
+            self.cache[key] = (summarize(res, seqs, history), res, seqs)
+        return self.cache[key]
+
+    def row(self, **kw):
+        o = self(**kw)[0]["overall"]["pred"]
+        return [o["mpjpe"], o["angular"]]
+
+
+def one_checkpoint_tables(ev):
+    """tab:cmp_baselines, tab:cmp_baselines_ar, tab:cmp_lack_prior, tab:cmp_noisy, tab:cmp_novel_sensor."""
+    T2, name = ev.cfg.T, NAMES[ev.method]
+    T1, T0 = max(2, T2 - 1), max(2, T2 - 2)  # T=4 -> T=3 and T=4 -> T=2
+    cols, tables = ["MPJPE", "Ang. Err"], {}
+    s = ev("gt")[0]["overall"]
+    tables["cmp_baselines"] = [("repeat last frame", [s["repeat_last"]["mpjpe"], s["repeat_last"]["angular"]]),
+                               ("constant velocity", [s["const_vel"]["mpjpe"], s["const_vel"]["angular"]]),
+                               (name, ev.row(history="gt"))]
+    s = ev("ar", T1=T1)[0]["overall"]
+    tables["cmp_baselines_ar"] = [("repeat last frame", [s["repeat_last"]["mpjpe"], s["repeat_last"]["angular"]]),
+                                  ("constant velocity", [s["const_vel"]["mpjpe"], s["const_vel"]["angular"]]),
+                                  (f"{name} (T={T2} -> T={T1})", ev.row(history="ar", T1=T1)),
+                                  (f"{name} (T={T2} -> T={T0})", ev.row(history="ar", T1=T0))]
+    tables["cmp_lack_prior"] = [(f"{name} (Start from GT, T={T2} -> T={T1})", ev.row(history="ar", T1=T1)),
+                                (f"{name} (Start from noise, T={T2} -> T={T1})", ev.row(history="ar", init="noise", T1=T1))]
+    tables["cmp_noisy"] = [(f"  T={T2} -> T={t1}, sigma = {sg:.2f}", ev.row(history="ar", T1=t1, noise=sg))
+                           for t1, sg in ((T1, 0.0), (T0, 0.01), (T0, 0.04))]
+    tables["cmp_novel_sensor"] = [(f"  T={T2} -> T={T1}, N={ev.cfg.N}" + (f" -> N={n}" if n != ev.cfg.N else ""),
+                                   ev.row(history="ar", T1=T1, N=n)) for n in [ev.cfg.N] + [n for n in (128, 64, 32) if n < ev.cfg.N]]
+    titles = {"cmp_baselines": "tab:cmp_baselines (GT poses as previous frames), toy MVPose3D",
+              "cmp_baselines_ar": "tab:cmp_baselines_ar (own predictions as previous frames), toy MVPose3D",
+              "cmp_lack_prior": "tab:cmp_lack_prior (initial pose from GT or from N(0, I)), toy MVPose3D",
+              "cmp_noisy": f"tab:cmp_noisy (Gaussian noise on every cloud), {name}, toy MVPose3D",
+              "cmp_novel_sensor": f"tab:cmp_novel_sensor (trained with N={ev.cfg.N}, tested with fewer), {name}, toy MVPose3D"}
+    for k, rows in tables.items():
+        print_table(titles[k], cols, rows)
+    return {k: [{"label": lab, "mpjpe": v[0], "angular": v[1]} for lab, v in rows] for k, rows in tables.items()}
+
+
+def multi_checkpoint_table(kind, paths, args, device):
+    """tab:cmp_sparse, tab:cmp_t, tab:ablation, tab:supp_ablation: one row per checkpoint."""
+    rows, name = [], None
+    for path in paths:
+        model, cfg, ckpt = _load(path, device)
+        ev = Evaluator(model, cfg, ckpt.get("run", {}), args, device)
+        name = NAMES[ev.method]
+        T1 = args.infer_frames or min(cfg.T, 3)
+        if kind == "ablation":  # the "Ours" row of tab:ablation is tab:cmp_baselines' GT-history number
+            on = [lab for flag, lab in ABLATIONS if getattr(cfg, flag, False)]
+            rows.append((" + ".join(on) or f"{name} (Ours)", ev.row(history="gt")))
+        elif kind == "supp_ablation":
+            last = " only T=1 for PC encoder," if cfg.pc_last_frame_only else ""
+            rows.append((f"{name} ({last} T={cfg.T} -> T={T1})".replace("( ", "("), ev.row(history="ar", T1=T1)))
+        elif kind == "sparse":
+            rows.append((f"  T={cfg.T} -> T={T1}, N={cfg.N}", ev.row(history="ar", T1=T1)))
+        else:  # "t"
+            rows.append((f"  T={cfg.T} -> T={T1}", ev.row(history="ar", T1=T1)))
+        print(f"  {path}: {rows[-1][0].strip()} -> MPJPE {rows[-1][1][0]:.2f} mm", file=sys.stderr)
+    titles = {"ablation": "tab:ablation (GT poses as previous frames)", "supp_ablation": "tab:supp_ablation (own predictions)",
+              "sparse": f"tab:cmp_sparse ({name}, trained and tested with N points, own predictions)",
+              "t": f"tab:cmp_t ({name}, trained with window T, own predictions)"}
+    print_table(titles[kind] + ", toy MVPose3D", ["MPJPE", "Ang. Err"], rows)
+    return [{"label": lab.strip(), "checkpoint": p, "mpjpe": v[0], "angular": v[1]} for (lab, v), p in zip(rows, paths)]
+
+
+# -----------------------------------------------------------------------------
+# --bench: streaming autoregressive inference from the raw cloud, and batched throughput
+
+
+def _sync(device):
+    if str(device).startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+@torch.inference_mode()
+def bench(model, ds, frames, device, batch=64):
+    """One stream (B = 1): per frame FPS of the raw cloud to N, centre, ring buffers of T clouds and T-1
+    poses, model.sample; frames per second end to end. Then B windows at once."""
+    cfg, T, N = model.cfg, model.cfg.T, model.cfg.N
+    model.eval()
+    seq = ds.sequence(0)
+    pose = torch.as_tensor(seq["pose"]).float().to(device)
+    F = min(len(pose), T - 1 + frames)
+    warm = 2 if F - T + 1 > 2 else 0  # predicted frames not timed
+    n = F - T + 1 - warm
+    out = {}
+    print(f"bench: B=1, T={T}, N={N}, I={cfg.I}, {n} timed frames of test sequence 0 (after {warm} warm-up), "
+          f"device {device}, {torch.get_num_threads()} threads")
+    for method in ("dm", "cfm"):
+        g = torch.Generator(device).manual_seed(0)
+        clouds, history = deque(maxlen=T), deque(maxlen=T - 1)
+        t_fps = t_all = 0.0
+        for f in range(F):
+            t0 = time.perf_counter()
+            raw = torch.as_tensor(ds.raw_cloud(0, f)).float().to(device)  # (n, 3) world frame, un-subsampled
+            if raw.shape[0] >= N:
+                idx = farthest_point_sample(raw[None], N)[0]
+            else:  # a sparse frame: repeat points cyclically
+                idx = torch.arange(N, device=device) % raw.shape[0]
+            P = raw[idx]
+            clouds.append(P - P.mean(0))  # (N, 3) centred on its centroid
+            _sync(device)
+            t1 = time.perf_counter()
+            if f < T - 1:  # the initial history: ground truth
+                history.append(pose[f])
+                continue
+            x = model.sample(torch.stack(list(clouds))[None], torch.stack(list(history))[None], method=method, generator=g)
+            history.append(x[0])
+            _sync(device)
+            if f >= T - 1 + warm:
+                t_fps += t1 - t0
+                t_all += time.perf_counter() - t0
+        P = torch.randn(batch, T, N, 3, generator=g, device=device) * 0.3
+        X = pose[:T - 1].expand(batch, -1, -1, -1).contiguous()
+        model.sample(P, X, method=method, generator=g)
+        _sync(device)
+        t0 = time.perf_counter()
+        model.sample(P, X, method=method, generator=g)
+        _sync(device)
+        tb = time.perf_counter() - t0
+        out[method] = {"stream_fps": n / t_all, "ms_per_frame": 1e3 * t_all / n, "fps_ms_per_frame": 1e3 * t_fps / n,
+                       "batched_frames_per_s": batch / tb, "batch": batch}
+        o = out[method]
+        print(f"  {NAMES[method]:<18} stream: {o['stream_fps']:.1f} frames/s ({o['ms_per_frame']:.1f} ms/frame, "
+              f"of which FPS {o['fps_ms_per_frame']:.1f} ms) | batched B={batch}: {o['batched_frames_per_s']:.1f} frames/s")
+    return out
+
+
+# -----------------------------------------------------------------------------
+# plots
+
+
+def _offset(s, gt, ts):
+    """(F', 1, 3) shift from root-relative joints to the centred cloud: root - centroid when the sequence
+    gives its world root ("root"), else (drawing only) the one that puts the GT joints' mean on the centroid."""
+    if "root" in s and "center" in s:
+        return (s["root"][ts] - s["center"][ts])[:, None]
+    return -gt.mean(-2, keepdim=True)
+
+
+def draw(res, seqs, args, parents):
+    """--plot: a grid of frames spread over the sequences; --gif: the first evaluated sequence."""
+    if args.plot:
+        E, n = len(res["gt"]), 8
+        frames = []
+        for i in sorted({round(v) for v in torch.linspace(0, E - 1, n).tolist()}):
+            s, t = seqs[int(res["seq"][i])], int(res["t"][i])
+            err = mpjpe(res["pred"][i, :, :3], res["gt"][i, :, :3])
+            off = _offset(s, res["gt"][i:i + 1, :, :3], [t])[0]
+            frames.append({"points": s["points"][t].numpy(), "pred": (res["pred"][i, :, :3] + off).numpy(),
+                           "gt": (res["gt"][i, :, :3] + off).numpy(), "title": f"{s['action']} t={t}: {err:.0f} mm"})
+        data.save_prediction_png(args.plot, frames, parents)
+        print(f"saved {args.plot}")
+    if args.gif:
+        m = res["seq"] == res["seq"][0]
+        s = seqs[int(res["seq"][0])]
+        t = res["t"][m]
+        off = _offset(s, res["gt"][m][..., :3], t.tolist())
+        data.save_sequence_gif(args.gif, [s["points"][k].numpy() for k in t.tolist()], (res["pred"][m][..., :3] + off).numpy(),
+                               (res["gt"][m][..., :3] + off).numpy(), parents)
+        print(f"saved {args.gif} ({len(t)} frames of {s['name']})")
+
+
+# -----------------------------------------------------------------------------
+
+
+def _load(path, device):
+    try:
+        return load_checkpoint(path, device)
+    except CheckpointError as e:
+        die(str(e))
+
+
+def build_parser():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--ckpt", help="checkpoint from train.py (required except with --bench or --tables-from)")
+    p.add_argument("--history", default="gt", choices=("gt", "ar"),
+                   help="previous frames: ground truth (tab:cmp_baselines) or own predictions (tab:cmp_baselines_ar)")
+    p.add_argument("--init", default="gt", choices=("gt", "noise"), help="ar: first T-1 poses from GT or N(0, I) (tab:cmp_lack_prior)")
+    p.add_argument("--points", type=int, default=None, help="points per test frame (default: the checkpoint's N)")
+    p.add_argument("--noise", type=float, default=0.0, help="std of Gaussian noise on every point, metres (tab:cmp_noisy)")
+    p.add_argument("--infer-frames", type=int, default=None, help="inference window T1 <= T ('T=4 -> T=3'; default: T)")
+    p.add_argument("--steps", type=int, default=None, help="sampling iterations <= I (default: I)")
+    p.add_argument("--method", default=None, choices=("dm", "cfm"), help="sampler (default: the checkpoint's)")
+    p.add_argument("--seed", type=int, default=0, help="seeds the sampling noise, --init noise and --noise (default: 0)")
+    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (default 0: torch's default; 1 helps on a shared CPU)")
+    p.add_argument("--dataset", default=None, help="toy or npz:[TRAIN.npz,]TEST.npz (default: the checkpoint's)")
+    p.add_argument("--data-size", default=None, choices=("tiny", "default", "full"), help="default: the checkpoint's")
+    p.add_argument("--data-root", default="data_cache")
+    p.add_argument("--max-seqs", type=int, default=None, help="evaluate this many test sequences, evenly spread (default: all)")
+    p.add_argument("--tables", action="store_true", help="rerun tab:cmp_baselines(_ar), cmp_lack_prior, cmp_noisy, cmp_novel_sensor")
+    p.add_argument("--tables-from", nargs="+", metavar="CKPT", help="checkpoints for one --table, one row each")
+    p.add_argument("--table", choices=("sparse", "t", "ablation", "supp_ablation"), default=None,
+                   help="which multi-checkpoint table --tables-from prints (tab:cmp_sparse, cmp_t, ablation, supp_ablation)")
+    p.add_argument("--plot", metavar="PNG", help="grid of frames: prediction against ground truth over the cloud")
+    p.add_argument("--gif", metavar="GIF", help="one test sequence as an animation")
+    p.add_argument("--json", metavar="PATH", help="all numbers, machine-readable")
+    p.add_argument("--bench", action="store_true", help="streaming inference fps (B=1) and batched throughput, DM and OT-CFM")
+    p.add_argument("--bench-frames", type=int, default=30, help="streamed frames in --bench (default: 30)")
+    return p
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = resolve_device(args.device)
+    report = {}
+    if args.tables_from:
+        if not args.table:
+            die("--tables-from needs --table {sparse,t,ablation,supp_ablation}")
+        report["table_" + args.table] = multi_checkpoint_table(args.table, args.tables_from, args, device)
+        if not args.ckpt:
+            return _write_json(args, report)
+    if not args.ckpt and not args.bench:
+        die("--ckpt PATH is required (or --bench, or --tables-from)")
+
+    if args.ckpt:
+        model, cfg, ckpt = _load(args.ckpt, device)
+        run = ckpt.get("run", {})
+        print(f"checkpoint {args.ckpt}: {NAMES[cfg.generative]}, step {ckpt['step']}, T={cfg.T} N={cfg.N} I={cfg.I}, "
+              f"val MPJPE {ckpt.get('metrics', {}).get('val_mpjpe', math.nan):.1f} mm")
+        report.update(checkpoint=args.ckpt, step=ckpt["step"], config=ckpt["config"])
+    else:
+        cfg, run = Point2PoseConfig(), {}
+        torch.manual_seed(0)
+        model = Point2Pose(cfg).to(device)
+        print("bench without --ckpt: an untrained model of the default config (timing only)")
+    if args.infer_frames is not None and not 2 <= args.infer_frames <= cfg.T:
+        die(f"--infer-frames must be in [2, T={cfg.T}], got {args.infer_frames}")
+    if args.steps is not None and not 1 <= args.steps <= cfg.I:
+        die(f"--steps must be in [1, I={cfg.I}], got {args.steps}")
+    if args.init == "noise" and args.history != "ar":
+        die("--init noise needs --history ar (with ground-truth history there is no initial pose to replace)")
+    ev = Evaluator(model, cfg, run, args, device)
+
+    if args.bench:
+        ds = ev.datasets.get(cfg.N) or make_dataset(args.dataset or run.get("dataset", "toy"), "test", cfg.T, cfg.N,
+                                                    size=args.data_size or run.get("data_size", "default"),
+                                                    root=args.data_root)
+        report["bench"] = bench(model, ds, args.bench_frames, device)
+        if not args.ckpt:
+            return _write_json(args, report)
+
+    summary, res, seqs = ev(args.history, args.init, args.infer_frames, args.points, args.noise)
+    T1 = args.infer_frames or cfg.T
+    desc = (f"{run.get('dataset', 'toy')} held-out subjects; history {args.history}" + (f" (init {args.init})" if args.history == "ar" else "")
+            + f", T={cfg.T}->{T1}, N={args.points or cfg.N}, noise {args.noise:g} m, {args.steps or cfg.I} steps, sampler {ev.method}")
+    print_summary(summary, NAMES[ev.method], desc)
+    report["eval"] = {"history": args.history, "init": args.init, "T": cfg.T, "T1": T1, "N": args.points or cfg.N,
+                      "noise": args.noise, "steps": args.steps or cfg.I, "method": ev.method, **summary}
+    if args.plot or args.gif:
+        draw(res, seqs, args, cfg.parents)
+    if args.tables:
+        report["tables"] = one_checkpoint_tables(ev)
+    return _write_json(args, report)
+
+
+def _write_json(args, report):
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(report, f, indent=1)
+        print(f"saved {args.json}")
+    return report
+
+
+if __name__ == "__main__":
+    main()

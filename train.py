@@ -1,0 +1,484 @@
+"""
+Train Point2Pose (WACV 2026) on the toy MVPose3D data, or on real data converted to npz.
+
+    python train.py                             # OT-CFM with defaults sized for a laptop CPU
+    python train.py --generative dm --out runs/dm
+    python train.py --epochs 30                 # the paper's LIPD schedule (sec:supp_exp_detail)
+    python train.py --resume --out runs/dm      # continue runs/dm/last.pt exactly where it stopped
+    python train.py --bench                     # step time, samples/s, GFLOP/s against the matmul peak
+
+The optimisation is the paper's (subsec:exp_imple, sec:supp_exp_detail): AdamW with a learning
+rate of 1e-4 and a weight decay of 1e-4, batch 32, T = 4, N = 256, I = 20, and "30 epochs, halving
+the learning rate after 20 epochs", i.e. the rate is halved after two thirds of the steps.
+Every field of Point2PoseConfig is a flag; the resolved config is printed at start and stored in
+the checkpoint, which is a plain dict read back with torch.load(..., weights_only=True).
+"""
+
+import argparse
+import dataclasses
+import functools
+import json
+import math
+import os
+import signal
+import sys
+import time
+
+import torch
+
+import data
+from point2pose import Point2Pose, Point2PoseConfig, angular_error, mpjpe
+
+FORMAT = "point2pose-v1"  # the checkpoint's "format" entry; sample.py refuses files without it
+
+# -----------------------------------------------------------------------------
+# config <-> flags <-> plain dict
+
+
+def _field_default(f):
+    return f.default_factory() if f.default is dataclasses.MISSING else f.default
+
+
+def _bool(s):
+    if s.lower() in ("1", "true", "yes", "on"):
+        return True
+    if s.lower() in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true or false, got {s!r}")
+
+
+def _int_tuple(s):
+    return tuple(int(v) for v in s.split(",") if v.strip() != "")
+
+
+def add_config_flags(parser):
+    """One flag per field of Point2PoseConfig, generated from the dataclass (no hand-kept list)."""
+    group = parser.add_argument_group("model and optimisation (Point2PoseConfig fields)")
+    for f in dataclasses.fields(Point2PoseConfig):
+        default = _field_default(f)
+        text = f.metadata.get("help", f.name.replace("_", " "))
+        kw = dict(dest=f.name, default=argparse.SUPPRESS, help=f"{text} (default: {default})")
+        if isinstance(default, bool):  # --no-global sets True, --no-global=false sets False
+            kw.update(nargs="?", const=True, type=_bool, metavar="BOOL")
+        elif isinstance(default, tuple):
+            kw.update(type=_int_tuple, metavar="I,J,...")
+            kw["help"] += "; write --parents=-1,0,... since the list starts with '-'"
+        elif default is None:
+            kw["type"] = float if "float" in str(f.type) else int if "int" in str(f.type) else str
+        else:
+            kw["type"] = type(default)
+        if f.name == "generative":
+            kw["choices"] = ("dm", "cfm")
+        group.add_argument("--" + f.name.replace("_", "-"), **kw)
+
+
+def config_to_dict(cfg):
+    """dataclasses.asdict with tuples as lists: plain data for the checkpoint and the json."""
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(cfg).items()}
+
+
+def config_from_dict(d):
+    """Rebuild a Point2PoseConfig from a checkpoint's dict; ValueError names the first bad field."""
+    fields = {f.name: f for f in dataclasses.fields(Point2PoseConfig)}
+    for k in d:
+        if k not in fields:
+            raise ValueError(f"checkpoint from another config: unknown field {k!r}")
+    for k in fields:
+        if k not in d:
+            raise ValueError(f"checkpoint from another config: field {k!r} is missing")
+    kw = {}
+    for k, v in d.items():
+        default = _field_default(fields[k])
+        kw[k] = tuple(v) if isinstance(default, tuple) and isinstance(v, (list, tuple)) else v
+    return Point2PoseConfig(**kw)
+
+
+def format_config(cfg):
+    return "\n".join(f"  {k} = {v}" for k, v in dataclasses.asdict(cfg).items())
+
+
+# -----------------------------------------------------------------------------
+# checkpoints: a plain dict, written atomically, read with weights_only=True
+
+
+def save_checkpoint(path, ckpt):
+    """torch.save to path.tmp, then os.replace: a crash never leaves a torn checkpoint."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = path + ".tmp"
+    torch.save(ckpt, tmp)
+    os.replace(tmp, path)
+
+
+class CheckpointError(Exception):
+    """A checkpoint that cannot be used; str(e) is one line for the user."""
+
+
+def load_checkpoint(path, device="cpu"):
+    """Read a Point2Pose checkpoint and rebuild its model from its own config.
+
+    Returns (model, cfg, ckpt). Raises CheckpointError with one line for a missing, truncated,
+    foreign or mismatched file. torch.load(weights_only=True) only rebuilds tensors and plain
+    containers, so a file crafted to run code when unpickled is refused before anything runs.
+    """
+    import pickle
+    if not os.path.isfile(path):
+        raise CheckpointError(f"checkpoint not found: {path}")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise CheckpointError(f"{path}: refused to unpickle (not plain tensors and containers, nothing was run): {first}")
+    except Exception as e:  # a truncated zip, a text file, an empty file...
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise CheckpointError(f"{path}: not a readable torch checkpoint (truncated or corrupt?): {first}")
+    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not a Point2Pose checkpoint (no 'format': '{FORMAT}' entry)")
+    missing = [k for k in ("config", "model", "step") if k not in ckpt]
+    if missing or not isinstance(ckpt["config"], dict) or not isinstance(ckpt["model"], dict):
+        raise CheckpointError(f"{path}: not a Point2Pose checkpoint (missing or malformed {missing or ['config/model']})")
+    try:
+        cfg = config_from_dict(ckpt["config"])
+        model = Point2Pose(cfg)
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{path}: {e}")
+    try:
+        model.load_state_dict(ckpt["model"])
+    except RuntimeError as e:
+        lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+        detail = lines[1] if len(lines) > 1 else lines[0]
+        raise CheckpointError(f"{path}: weights do not match the checkpoint's config: {detail[:300]}")
+    return model.to(device), cfg, ckpt
+
+
+# -----------------------------------------------------------------------------
+# data: in memory, batched by indexing with a seeded permutation (no DataLoader workers)
+
+
+@functools.lru_cache(maxsize=8)  # read-only; sample.py --tables and the tests load each set once per process
+def make_dataset(spec, split, T, N, size="default", views=1, seed=0, root="data_cache"):
+    """--dataset toy -> ToyMVPose3D (held-out subjects 11-12 as "test"); npz:TRAIN.npz,TEST.npz -> NpzSequences."""
+    if spec == "toy":
+        return data.ToyMVPose3D(split, T=T, N=N, views=views, size=size, seed=seed, root=root)
+    if spec.startswith("npz:"):  # training needs both files; evaluation reads the last one named
+        paths = spec[4:].split(",")
+        if split == "train" and len(paths) != 2:
+            raise SystemExit(f"error: training on npz data needs --dataset npz:TRAIN.npz,TEST.npz, got {spec!r}")
+        return data.NpzSequences(paths[0] if split == "train" else paths[-1], T=T, N=N, seed=seed)
+    raise SystemExit(f"error: --dataset must be toy or npz:TRAIN.npz,TEST.npz, got {spec!r}")
+
+
+def get_batch(ds, idx, device):
+    """Stack dataset items idx into (B, T, N, 3) points, (B, T-1, J, 9) history, (B, J, 9) target."""
+    items = [ds[int(i)] for i in idx]
+    return {k: torch.stack([torch.as_tensor(it[k]) for it in items]).float().to(device)
+            for k in ("points", "history", "target")}
+
+
+def resolve_device(name):
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("error: --device cuda but torch.cuda.is_available() is False")
+    return name
+
+
+def fmt_time(s):
+    s = int(max(s, 0))
+    return f"{s // 3600}h{s // 60 % 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
+
+
+# -----------------------------------------------------------------------------
+# validation on the held-out subjects, ground-truth history
+
+
+@torch.no_grad()
+def validate(model, val, seed, chunk=64):
+    """MPJPE (mm) and angular error (deg) of model.sample on the fixed validation windows."""
+    model.eval()
+    g = torch.Generator(val["points"].device).manual_seed(seed)
+    preds = [model.sample(val["points"][s:s + chunk], val["history"][s:s + chunk], generator=g)
+             for s in range(0, len(val["points"]), chunk)]
+    model.train()
+    pred, gt = torch.cat(preds), val["target"]  # (V, J, 9)
+    return mpjpe(pred[..., :3], gt[..., :3]), angular_error(pred[..., 3:], gt[..., 3:])
+
+
+def baselines(val):
+    """Repeat-last-frame and constant-velocity (2 x_{t-1} - x_{t-2}) on the same windows."""
+    h, gt = val["history"], val["target"]
+    out = {"repeat_last_mpjpe": mpjpe(h[:, -1, :, :3], gt[..., :3])}
+    if h.shape[1] >= 2:
+        out["const_vel_mpjpe"] = mpjpe((2 * h[:, -1] - h[:, -2])[..., :3], gt[..., :3])
+    return out
+
+
+# -----------------------------------------------------------------------------
+# --bench: training steps at the paper's setting, FLOPs and the machine's matmul peak
+
+
+def random_batch(cfg, B, device, g):
+    points = 0.3 * torch.randn(B, cfg.T, cfg.N, 3, generator=g, device=device)  # (B, T, N, 3)
+    eye6 = torch.tensor([1.0, 0, 0, 0, 1, 0], device=device)
+    pose = torch.cat([0.3 * torch.randn(B, cfg.T, cfg.J, 3, generator=g, device=device),
+                      eye6 + 0.1 * torch.randn(B, cfg.T, cfg.J, 6, generator=g, device=device)], -1)  # (B, T, J, 9)
+    return points, pose[:, :-1], pose[:, -1]
+
+
+def matmul_peak(device, n=2048, reps=5):
+    """GFLOP/s of an n x n x n float32 matmul, the best of reps (2 n^3 FLOPs each)."""
+    a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
+    best = math.inf
+    for _ in range(reps + 1):
+        _sync(device)
+        t0 = time.perf_counter()
+        a @ b
+        _sync(device)
+        best = min(best, time.perf_counter() - t0)
+    return 2 * n ** 3 / best / 1e9
+
+
+def _sync(device):
+    if str(device).startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def bench(cfg, device, steps, peak_size=2048):
+    from torch.utils.flop_counter import FlopCounterMode
+    B = cfg.batch_size
+    print(f"bench: {cfg.generative}, B={B} T={cfg.T} N={cfg.N} J={cfg.J} I={cfg.I}, device {device}, "
+          f"{torch.get_num_threads()} threads")
+    g = torch.Generator(device).manual_seed(0)
+    torch.manual_seed(0)
+    model = Point2Pose(cfg).to(device)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    points, history, target = random_batch(cfg, B, device, g)
+
+    def one_step():
+        loss = model.loss(points, history, target, generator=g)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+
+    with FlopCounterMode(display=False) as counter:  # forward + backward of one step
+        model.loss(points, history, target, generator=g).backward()
+    flops = counter.get_total_flops()
+    for _ in range(2):  # warm-up
+        one_step()
+    _sync(device)
+    times = []
+    for k in range(steps):
+        t0 = time.perf_counter()
+        one_step()
+        _sync(device)
+        times.append(time.perf_counter() - t0)
+        print(f"\r  step {k + 1}/{steps}: {times[-1] * 1e3:.1f} ms", end="", flush=True)
+    print()
+    dt = sorted(times)[len(times) // 2]  # median
+    peak = matmul_peak(device, peak_size)
+    achieved = flops / dt / 1e9
+    print(f"bench: {dt * 1e3:.1f} ms/step (median of {steps}), {B / dt:.1f} samples/s, "
+          f"{flops / 1e9:.3f} GFLOP/step (forward+backward, FlopCounterMode), {achieved:.2f} GFLOP/s achieved "
+          f"vs {peak:.1f} GFLOP/s float32 matmul peak ({peak_size}^3) = {achieved / peak:.1%} of peak")
+    return {"ms_per_step": dt * 1e3, "samples_per_s": B / dt, "gflop_per_step": flops / 1e9,
+            "gflops": achieved, "peak_gflops": peak}
+
+
+# -----------------------------------------------------------------------------
+# training
+
+
+def build_parser():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="out", help="directory for last.pt, best.pt and log.jsonl (default: out)")
+    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"), help="default: auto (cuda if available)")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (default 0: torch's default; 1 helps on a shared CPU)")
+    p.add_argument("--seed", type=int, default=None, help="seeds the weights, the data order and the noise (default: 0)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue OUT/last.pt exactly (its config, data and RNG states); flags given override its config")
+    p.add_argument("--dataset", default=None, help="toy or npz:TRAIN.npz,TEST.npz (data.NPZ_LAYOUT; default: toy)")
+    p.add_argument("--data-size", default=None, choices=("tiny", "default", "full"), help="toy data size (default: default)")
+    p.add_argument("--views", type=int, default=None, help="toy sensors fused per frame (default: 1, as in the paper)")
+    p.add_argument("--data-root", default="data_cache", help="cache folder of the toy data (default: data_cache)")
+    p.add_argument("--eval-every", type=int, default=200, help="steps between validation lines and checkpoints (default: 200)")
+    p.add_argument("--val-windows", type=int, default=256, help="held-out windows in each validation (default: 256)")
+    p.add_argument("--log-every", type=int, default=20, help="steps between progress lines (default: 20)")
+    p.add_argument("--stop-after", type=int, default=None,
+                   help="save last.pt and stop after this step, as Ctrl-C would (the schedule is unchanged, for --resume)")
+    p.add_argument("--bench", action="store_true", help="time training steps at the configured (paper's) setting and exit")
+    p.add_argument("--bench-steps", type=int, default=10, help="timed steps of --bench (default: 10)")
+    p.add_argument("--peak-size", type=int, default=2048, help="n of the n^3 matmul that measures --bench's peak (default: 2048)")
+    add_config_flags(p)
+    return p
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = resolve_device(args.device)
+    explicit = {f.name: getattr(args, f.name) for f in dataclasses.fields(Point2PoseConfig) if hasattr(args, f.name)}
+    last_path, best_path, log_path = (os.path.join(args.out, n) for n in ("last.pt", "best.pt", "log.jsonl"))
+
+    ckpt = None
+    if args.resume:
+        try:
+            model, cfg, ckpt = load_checkpoint(last_path)
+        except CheckpointError as e:
+            raise SystemExit(f"error: --resume: {e}")
+        if explicit:  # flags given with --resume override the checkpoint's config; the weights must still fit
+            cfg = dataclasses.replace(cfg, **explicit)
+            model = Point2Pose(cfg)
+            try:
+                model.load_state_dict(ckpt["model"])
+            except RuntimeError as e:
+                raise SystemExit(f"error: --resume: the flags {sorted(explicit)} change the model's shape: "
+                                 f"{str(e).splitlines()[-1].strip()[:200]}")
+        run = dict(ckpt.get("run", {}))
+    else:
+        cfg = Point2PoseConfig(**explicit)
+        run = {}
+    for k, default in (("seed", 0), ("dataset", "toy"), ("data_size", "default"), ("views", 1)):
+        if getattr(args, k) is not None:
+            run[k] = getattr(args, k)
+        run.setdefault(k, default)
+    print("config:\n" + format_config(cfg))
+    print("run: " + ", ".join(f"{k}={v}" for k, v in run.items()) + f", device={device}, out={args.out}")
+
+    if args.bench:
+        return bench(cfg, device, args.bench_steps, args.peak_size)
+
+    # data: training windows of subjects 1-10, a fixed set of held-out windows (subjects 11-12) for validation
+    t0 = time.time()
+    kw = dict(size=run["data_size"], views=run["views"], seed=run["seed"], root=args.data_root)
+    train_ds = make_dataset(run["dataset"], "train", cfg.T, cfg.N, **kw)
+    val_ds = make_dataset(run["dataset"], "test", cfg.T, cfg.N, **kw)
+    n_val = min(args.val_windows, len(val_ds))
+    val_idx = torch.linspace(0, len(val_ds) - 1, n_val).round().long().unique()
+    val = get_batch(val_ds, val_idx, device)
+    ref = baselines(val)
+    print(f"data: {len(train_ds)} training windows, {len(val_ds)} held-out windows ({len(val_idx)} validated), "
+          f"{time.time() - t0:.1f}s")
+
+    B = cfg.batch_size
+    steps_per_epoch = max(1, len(train_ds) // B)  # the last partial batch of an epoch is dropped
+    total_steps = max(1, int(round(cfg.epochs * steps_per_epoch)))
+    if getattr(cfg, "max_steps", None):
+        total_steps = min(total_steps, cfg.max_steps)
+    decay_step = int(total_steps * 2 / 3)  # "halving the learning rate after 20 [of 30] epochs"
+
+    # model, optimizer, and the two random streams: torch's global one (weights, dropout) and the
+    # generator of the loss's noise and i draws; both are stored so a resumed run is exact
+    if ckpt is None:
+        torch.manual_seed(run["seed"])
+        model = Point2Pose(cfg)
+    model = model.to(device)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    gen = torch.Generator(device).manual_seed(run["seed"])
+    step, metrics = 0, {"best_val_mpjpe": math.inf}
+    if ckpt is not None:
+        optimizer.load_state_dict(ckpt["optimizer"])
+        gen.set_state(ckpt["rng"]["generator"])
+        torch.set_rng_state(ckpt["rng"]["torch"])
+        if device == "cuda" and "cuda" in ckpt["rng"]:
+            torch.cuda.set_rng_state(ckpt["rng"]["cuda"])
+        step, metrics = ckpt["step"], dict(ckpt["metrics"])
+        print(f"resumed {last_path} at step {step}")
+    n_params = sum(p.numel() for p in model.parameters())
+    print(f"model: Point2Pose_{cfg.generative}, {n_params / 1e6:.2f}M parameters; {total_steps} steps "
+          f"({cfg.epochs} epochs of {steps_per_epoch}), lr {cfg.lr:g} halved at step {decay_step}")
+    print(f"baselines on the validation windows: repeat last frame {ref['repeat_last_mpjpe']:.1f} mm"
+          + (f", constant velocity {ref['const_vel_mpjpe']:.1f} mm" if "const_vel_mpjpe" in ref else ""))
+
+    # log.jsonl: one line per progress / validation line; on resume, drop what came after the checkpoint
+    os.makedirs(args.out, exist_ok=True)
+    old = []
+    if ckpt is not None and os.path.exists(log_path):
+        with open(log_path) as f:
+            old = [ln for ln in f if json.loads(ln)["step"] <= step]
+    log_file = open(log_path, "w")
+    log_file.writelines(old)
+
+    def log(rec):
+        log_file.write(json.dumps(rec) + "\n")
+        log_file.flush()
+
+    def checkpoint(path):
+        save_checkpoint(path, {
+            "format": FORMAT, "config": config_to_dict(cfg), "model": model.state_dict(),
+            "optimizer": optimizer.state_dict(), "step": step, "epoch": step // steps_per_epoch,
+            "metrics": metrics, "run": run,
+            "rng": {"torch": torch.get_rng_state(), "generator": gen.get_state(),
+                    **({"cuda": torch.cuda.get_rng_state()} if device == "cuda" else {})}})
+
+    # Ctrl-C: finish the step in flight, save last.pt, exit; a second Ctrl-C quits at once
+    interrupted = []
+
+    def on_sigint(signum, frame):
+        if interrupted:
+            raise KeyboardInterrupt
+        interrupted.append(True)
+        print("\ninterrupt: saving last.pt after this step (Ctrl-C again to quit without saving)", flush=True)
+
+    previous_handler = signal.signal(signal.SIGINT, on_sigint)
+    perm, start_step, t_start, t_log, step_log = None, step, time.time(), time.time(), step
+    model.train()
+    try:
+        while step < total_steps:
+            epoch, pos = divmod(step, steps_per_epoch)
+            if perm is None or pos == 0:  # the epoch's order depends on (seed, epoch) only
+                g_epoch = torch.Generator().manual_seed(run["seed"] * 1_000_003 + epoch)
+                perm = torch.randperm(len(train_ds), generator=g_epoch)
+            batch = get_batch(train_ds, perm[pos * B:(pos + 1) * B], device)
+            lr = cfg.lr * (0.5 if step >= decay_step else 1.0)
+            for group in optimizer.param_groups:
+                group["lr"] = lr
+
+            loss = model.loss(batch["points"], batch["history"], batch["target"], generator=gen)
+            if not torch.isfinite(loss):
+                kept = f"the last good checkpoint is {last_path}" if os.path.exists(last_path) else "no checkpoint was written yet"
+                raise SystemExit(f"error: non-finite loss ({loss.item()}) at step {step + 1}; stopping, {kept}")
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            step += 1
+            metrics["loss"] = loss.item()
+
+            if step % args.log_every == 0 or step == total_steps:
+                now = time.time()
+                rate = (step - step_log) * B / max(now - t_log, 1e-9)
+                eta = (total_steps - step) * (now - t_start) / (step - start_step)
+                print(f"step {step}/{total_steps} | epoch {step / steps_per_epoch:.2f}/{cfg.epochs} | loss {metrics['loss']:.6f} "
+                      f"| lr {lr:.2g} | {rate:.1f} samples/s | ETA {fmt_time(eta)}", flush=True)
+                log({"step": step, "epoch": step / steps_per_epoch, "loss": metrics["loss"], "lr": lr})
+                t_log, step_log = now, step
+
+            if step % args.eval_every == 0 or step == total_steps:
+                t_val = time.time()
+                val_mpjpe, val_ang = validate(model, val, seed=run["seed"] + 1)
+                metrics.update(val_mpjpe=val_mpjpe, val_angular=val_ang, val_step=step, **ref)
+                better = val_mpjpe < metrics["best_val_mpjpe"]
+                if better:
+                    metrics["best_val_mpjpe"], metrics["best_step"] = val_mpjpe, step
+                print(f"val step {step}: MPJPE {val_mpjpe:.1f} mm, angular error {val_ang:.2f} deg "
+                      f"(repeat last {ref['repeat_last_mpjpe']:.1f} mm; gt history, {len(val_idx)} held-out windows, "
+                      f"{time.time() - t_val:.1f}s){' *best' if better else ''}", flush=True)
+                log({"step": step, "val_mpjpe": val_mpjpe, "val_angular": val_ang})
+                checkpoint(last_path)
+                if better:
+                    checkpoint(best_path)
+
+            if interrupted or step == args.stop_after:
+                checkpoint(last_path)
+                print(f"stopped at step {step}/{total_steps}; saved {last_path} (continue with --resume --out {args.out})")
+                break
+        else:
+            print(f"done: {step} steps in {fmt_time(time.time() - t_start)}; best val MPJPE "
+                  f"{metrics['best_val_mpjpe']:.1f} mm at step {metrics.get('best_step')}; {best_path}")
+    finally:
+        signal.signal(signal.SIGINT, previous_handler)
+        log_file.close()
+    return metrics
+
+
+if __name__ == "__main__":
+    main()
