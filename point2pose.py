@@ -51,6 +51,9 @@ class Point2PoseConfig:
     sigma: float = 0.01                 # OT-CFM fixed noise sigma (Noise perturbation mechanism)
     cfm_sampler: str = "literal"        # "literal": eq:cfm_inference_perturb with fresh noise; "euler": ODE step
     rotation_residual: bool = False     # eq:rotation_attn's R_noisy + f; off by default, see Denoiser
+    history_residual: bool = True       # X_pred = gate * X_(T-1) + denoiser output; see Point2Pose.denoise
+    history_noise_p: float = 0.1        # training windows whose history is replaced by N(0, I) (--init noise)
+    history_jitter: float = 0.01        # max std of a per-window offset added to the training history (AR drift)
     train_i_closed: bool = False        # draw training i from all of [0, I] instead of the levels sampling visits
     # ablations of tab:ablation and tab:supp_ablation
     no_global: bool = False             # (a) w/o global feature: F_p = F_local
@@ -62,7 +65,7 @@ class Point2PoseConfig:
     pc_last_frame_only: bool = False    # tab:supp_ablation: the point cloud encoder sees only the last frame
     regression: bool = False            # non-generative baseline: same encoders, X regressed in one pass
     # optimisation (subsec:exp_imple, sec:supp_exp_detail)
-    lr: float = 1e-4                    # AdamW learning rate, halved after two thirds of the epochs
+    lr: float = 5e-4                    # AdamW rate, halved after 2/3 of the epochs; the paper: 1e-4 over 20-30 epochs
     weight_decay: float = 1e-4          # AdamW weight decay
     batch_size: int = 32
     epochs: int = 3                     # sized for a <= 15 min CPU run on the toy set; the paper uses 20-30
@@ -547,6 +550,8 @@ class Point2Pose(nn.Module):
         else:
             self.denoiser_J = Denoiser(cfg, 3, k_px, residual=False)      # eq:coordinate_attn
             self.denoiser_R = Denoiser(cfg, 6, 3 + k_px, residual=cfg.rotation_residual)  # eq:rotation_attn
+        self.gate = nn.Linear(k_px, 1)                                    # history_residual's gate logit / 10
+        nn.init.constant_(self.gate.bias, 0.7)                            # starts open: sigmoid(7) = 0.999
         self.register_buffer("abar", ddpm_schedule(cfg.I, cfg.schedule).float())
 
     def check_inputs(self, points, history, target=None):
@@ -578,17 +583,50 @@ class Point2Pose(nn.Module):
             return f_p
         return torch.cat([self.history_encoder(history), f_p], -1)
 
-    def denoise(self, x_noisy, f_px, i):
+    def denoise(self, x_noisy, f_px, i, anchor=None):
         """eq:denoising_coord_rotation, eq:denoising_overview: J_pred = f_J(J_noisy, F_px, e_i, e_J), then
-        R_pred = R_noisy + f_R(R_noisy, J_pred, F_px, e_i, e_J); X_pred = [J_pred; R_pred].
-        x_noisy (B, J, 9), f_px (B, J, k_px), i a number or (B,) -> (B, J, 9)."""
+        R_pred = f_R(R_noisy, J_pred, F_px, e_i, e_J); X_pred = [J_pred; R_pred].
+        x_noisy (B, J, 9), f_px (B, J, k_px), i a number or (B,), anchor (B, J, 9) or None -> (B, J, 9).
+
+        With an anchor (the last history pose X_(T-1), history_residual=True) the denoisers predict the
+        change from it: X_pred = g * X_(T-1) + f, with a per-joint gate g = sigmoid(Linear(F_px)). This is
+        not in the paper. It is the same kind of skip as eq:rotation_attn's residual, taken from the history
+        instead of the noisy input, and it is what lets a 15-minute CPU run use the history to the last
+        millimetre: without it, held-out MPJPE with ground-truth history was 110 mm after 400 steps, 9x
+        the repeat-last-frame baseline (README). The gate lets the model drop a history that disagrees with
+        the points (training replaces 10% of the histories with noise, history_noise_p)."""
         i = torch.as_tensor(i, device=x_noisy.device).expand(x_noisy.shape[0])
         e = embeddings(i, self.cfg.J)                                     # (B, J, 6)
+        skip = 0.0 if anchor is None else self.gate_weight(f_px) * anchor   # (B, J, 9)
         if self.cfg.joint_denoiser:
-            return self.denoiser_X(x_noisy, f_px, e)
-        j_pred = self.denoiser_J(x_noisy[..., :3], f_px, e)
-        r_pred = self.denoiser_R(x_noisy[..., 3:], torch.cat([j_pred, f_px], -1), e)
+            return skip + self.denoiser_X(x_noisy, f_px, e)
+        skip = skip if anchor is not None else torch.zeros_like(x_noisy)
+        j_pred = skip[..., :3] + self.denoiser_J(x_noisy[..., :3], f_px, e)
+        r_pred = skip[..., 3:] + self.denoiser_R(x_noisy[..., 3:], torch.cat([j_pred, f_px], -1), e)
         return torch.cat([j_pred, r_pred], -1)
+
+    def gate_weight(self, f_px):
+        """history_residual's gate g = sigmoid(10 Linear(F_px)) (B, J, 1). Starting at 0.95 cost a 5% shrink of
+        every joint that the denoiser had to undo, and the logit took thousands of steps to move; the factor
+        10 lets it open fully, or close on a noise history, within a few hundred."""
+        return torch.sigmoid(10 * self.gate(f_px))
+
+    def anchor(self, history):
+        """The last history pose X_(T-1) (B, J, 9) when history_residual is on, else None."""
+        return history[:, -1] if self.cfg.history_residual and not self.cfg.no_pose_point else None
+
+    def augment_history(self, history, generator=None):
+        """Training-time history corruption (not in the paper): each window's history gets a constant offset
+        of std u * history_jitter (u ~ U(0, 1)), the drift of an autoregressive run, and with probability
+        history_noise_p it is replaced by N(0, I), as `sample.py --init noise` starts (tab:cmp_lack_prior)."""
+        cfg = self.cfg
+        B, dev = history.shape[0], history.device
+        u = torch.rand(B, 1, 1, 1, generator=generator, device=dev)
+        offset = torch.randn(B, 1, *history.shape[2:], generator=generator, device=dev)
+        history = history + cfg.history_jitter * u * offset
+        noise = torch.randn(history.shape, generator=generator, device=dev)
+        replace = torch.rand(B, 1, 1, 1, generator=generator, device=dev) < cfg.history_noise_p
+        return torch.where(replace, noise, history)
 
     def _groups(self):
         """The factorized perturbation treats J and R apart (subsubsec:method_noise_perturbation)."""
@@ -619,16 +657,17 @@ class Point2Pose(nn.Module):
         train_i_closed=True draws from all of {0..I}. Returns a scalar."""
         cfg = self.cfg
         self.check_inputs(points, history, target)
-        f_px = self.encode(points, history)
+        history = self.augment_history(history, generator)
+        f_px, anchor = self.encode(points, history), self.anchor(history)
         B = target.shape[0]
         if cfg.regression:
-            return pose_loss(self.denoise(torch.zeros_like(target), f_px, 0), target)
+            return pose_loss(self.denoise(torch.zeros_like(target), f_px, 0, anchor), target)
         lo, hi = (0, cfg.I + 1) if cfg.train_i_closed else ((1, cfg.I + 1) if cfg.generative == "dm" else (0, cfg.I))
         i = torch.randint(lo, hi, (B,), generator=generator, device=target.device)
-        return pose_loss(self.denoise(self.perturb(target, i, generator), f_px, i), target)
+        return pose_loss(self.denoise(self.perturb(target, i, generator), f_px, i, anchor), target)
 
     @torch.no_grad()
-    def sample(self, points, history, method=None, generator=None, steps=None, f_px=None):
+    def sample(self, points, history, method=None, generator=None, steps=None):
         """alg:algorithm_inference (DM) / eq:cfm_inference_perturb (OT-CFM): X_pred (B, J, 9) from noise.
 
         DM: X_I ~ N(0, I); for i = I..1 (or a DDIM subsequence of `steps` levels) X_pred_i = denoise(X_i),
@@ -645,24 +684,23 @@ class Point2Pose(nn.Module):
             raise ValueError(f"method must be 'dm' or 'cfm', got {method!r}")
         if not 1 <= steps <= cfg.I:
             raise ValueError(f"steps must be in [1, I={cfg.I}], got {steps}")
-        if f_px is None:
-            self.check_inputs(points, history)
-            f_px = self.encode(points, history)
+        self.check_inputs(points, history)
+        f_px, anchor = self.encode(points, history), self.anchor(history)
         B, dev = f_px.shape[0], f_px.device
         shape = (B, cfg.J, 9)
         if cfg.regression:
-            return self.denoise(torch.zeros(shape, device=dev), f_px, 0)
+            return self.denoise(torch.zeros(shape, device=dev), f_px, 0, anchor)
         x = torch.randn(shape, generator=generator, device=dev)
         if method == "dm":
             levels = torch.linspace(cfg.I, 0, steps + 1).round().long().tolist()
             for i, i_prev in zip(levels[:-1], levels[1:]):
-                x0_pred = self.denoise(x, f_px, i)
+                x0_pred = self.denoise(x, f_px, i, anchor)
                 noise = torch.randn(shape, generator=generator, device=dev) if cfg.eta else 0.0
                 x = ddim_step(x, x0_pred, self.abar[i], self.abar[i_prev], cfg.eta, noise)
             return x
         levels = [k * cfg.I / steps for k in range(steps)] + [cfg.I]
         for i, i_next in zip(levels[:-1], levels[1:]):
-            x1_pred = self.denoise(x, f_px, i)
+            x1_pred = self.denoise(x, f_px, i, anchor)
             if i_next == cfg.I:
                 return x1_pred
             t, t_next = i / cfg.I, i_next / cfg.I
