@@ -51,7 +51,7 @@ class Point2PoseConfig:
     sigma: float = 0.01                 # OT-CFM fixed noise sigma (Noise perturbation mechanism)
     cfm_sampler: str = "literal"        # "literal": eq:cfm_inference_perturb with fresh noise; "euler": ODE step
     rotation_residual: bool = False     # eq:rotation_attn's R_noisy + f; off by default, see Denoiser
-    history_residual: bool = True       # X_pred = gate * X_(T-1) + denoiser output; see Point2Pose.denoise
+    history_residual: str = "velocity"  # X_pred = gate * anchor + denoiser output: "velocity", "last", "none"
     history_noise_p: float = 0.1        # training windows whose history is replaced by N(0, I) (--init noise)
     history_jitter: float = 0.01        # max std of a per-window offset added to the training history (AR drift)
     train_i_closed: bool = False        # draw training i from all of [0, I] instead of the levels sampling visits
@@ -80,6 +80,8 @@ class Point2PoseConfig:
             raise ValueError(f"cfm_sampler must be 'literal' or 'euler', got {self.cfm_sampler!r}")
         if self.schedule not in ("cosine", "linear"):
             raise ValueError(f"schedule must be 'cosine' or 'linear', got {self.schedule!r}")
+        if self.history_residual not in ("velocity", "last", "none"):
+            raise ValueError(f"history_residual must be 'velocity', 'last' or 'none', got {self.history_residual!r}")
         if self.T < 2:
             raise ValueError(f"T must be >= 2 (T point clouds and T-1 history poses), got {self.T}")
         if self.no_global and self.no_local:
@@ -550,8 +552,8 @@ class Point2Pose(nn.Module):
         else:
             self.denoiser_J = Denoiser(cfg, 3, k_px, residual=False)      # eq:coordinate_attn
             self.denoiser_R = Denoiser(cfg, 6, 3 + k_px, residual=cfg.rotation_residual)  # eq:rotation_attn
-        self.gate = nn.Linear(k_px, 1)                                    # history_residual's gate logit / 10
-        nn.init.constant_(self.gate.bias, 0.7)                            # starts open: sigmoid(7) = 0.999
+        self.gate = nn.Linear(k_px, 1)                                    # history_residual's gate logit / 5
+        nn.init.constant_(self.gate.bias, 1.2)                            # starts open: sigmoid(6) = 0.9975
         self.register_buffer("abar", ddpm_schedule(cfg.I, cfg.schedule).float())
 
     def check_inputs(self, points, history, target=None):
@@ -588,12 +590,12 @@ class Point2Pose(nn.Module):
         R_pred = f_R(R_noisy, J_pred, F_px, e_i, e_J); X_pred = [J_pred; R_pred].
         x_noisy (B, J, 9), f_px (B, J, k_px), i a number or (B,), anchor (B, J, 9) or None -> (B, J, 9).
 
-        With an anchor (the last history pose X_(T-1), history_residual=True) the denoisers predict the
-        change from it: X_pred = g * X_(T-1) + f, with a per-joint gate g = sigmoid(Linear(F_px)). This is
-        not in the paper. It is the same kind of skip as eq:rotation_attn's residual, taken from the history
-        instead of the noisy input, and it is what lets a 15-minute CPU run use the history to the last
-        millimetre: without it, held-out MPJPE with ground-truth history was 110 mm after 400 steps, 9x
-        the repeat-last-frame baseline (README). The gate lets the model drop a history that disagrees with
+        With an anchor (from the history, see `anchor`) the denoisers predict the change from it:
+        X_pred = g * anchor + f, with a per-joint gate g (`gate_weight`). This is not in the paper. It is
+        the same kind of skip as eq:rotation_attn's residual, taken from the history instead of the noisy
+        input, and it is what lets a 15-minute CPU run use the history to the last millimetre: without it,
+        held-out MPJPE with ground-truth history was 110 mm after 400 steps and 63 mm after 1146, 5x the
+        repeat-last-frame baseline (README). The gate lets the model drop a history that disagrees with
         the points (training replaces 10% of the histories with noise, history_noise_p)."""
         i = torch.as_tensor(i, device=x_noisy.device).expand(x_noisy.shape[0])
         e = embeddings(i, self.cfg.J)                                     # (B, J, 6)
@@ -606,14 +608,22 @@ class Point2Pose(nn.Module):
         return torch.cat([j_pred, r_pred], -1)
 
     def gate_weight(self, f_px):
-        """history_residual's gate g = sigmoid(10 Linear(F_px)) (B, J, 1). Starting at 0.95 cost a 5% shrink of
+        """history_residual's gate g = sigmoid(5 Linear(F_px)) (B, J, 1). Starting at 0.95 cost a 5% shrink of
         every joint that the denoiser had to undo, and the logit took thousands of steps to move; the factor
-        10 lets it open fully, or close on a noise history, within a few hundred."""
-        return torch.sigmoid(10 * self.gate(f_px))
+        5 lets it open fully, or close on a noise history, within a few hundred."""
+        return torch.sigmoid(5 * self.gate(f_px))
 
     def anchor(self, history):
-        """The last history pose X_(T-1) (B, J, 9) when history_residual is on, else None."""
-        return history[:, -1] if self.cfg.history_residual and not self.cfg.no_pose_point else None
+        """The skip of history_residual (B, J, 9), or None: "last" is the last history pose X_(T-1);
+        "velocity" (default) extrapolates it at constant velocity, 2 X_(T-1) - X_(T-2) (X_(T-1) when the
+        history has one frame). With "last" the denoiser has to learn the velocity from the ST-GCN
+        features, and on the toy data it stayed at ~15 mm (repeat-last 12 mm, constant velocity 3 mm)."""
+        mode = self.cfg.history_residual
+        if mode == "none" or self.cfg.no_pose_point:
+            return None
+        if mode == "last" or history.shape[1] < 2:
+            return history[:, -1]
+        return 2 * history[:, -1] - history[:, -2]
 
     def augment_history(self, history, generator=None):
         """Training-time history corruption (not in the paper): each window's history gets a constant offset
@@ -709,3 +719,42 @@ class Point2Pose(nn.Module):
             else:
                 eps = torch.randn(shape, generator=generator, device=dev)
                 x = cfm_perturb(self._ot_noise(x1_pred, generator), x1_pred, t_next, cfg.sigma, eps)
+
+
+if __name__ == "__main__":
+    import argparse
+    from torch.utils import benchmark
+    ap = argparse.ArgumentParser(description="Point2Pose model file. --bench times FPS, one denoiser call and "
+                                 "one training step at the paper's setting with torch.utils.benchmark.")
+    ap.add_argument("--bench", action="store_true", help="run the micro-benchmarks")
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (default: torch's)")
+    args = ap.parse_args()
+    if not args.bench:
+        ap.print_help()
+        raise SystemExit(0)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+
+    def timeit(label, stmt, **env):
+        t = benchmark.Timer(stmt, globals=env).blocked_autorange(min_run_time=2.0)
+        print(f"{label:<58} {t.median * 1e3:8.3f} ms (median of {len(t.times)} blocks)")
+
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
+    g = torch.Generator().manual_seed(0)
+    timeit("FPS 128 clouds x 256 points -> 32", "fps(p, 32)", fps=farthest_point_sample, p=torch.rand(128, 256, 3, generator=g))
+    timeit("FPS 1 cloud x 10,000 points -> 256", "fps(p, 256)", fps=farthest_point_sample, p=torch.rand(1, 10000, 3, generator=g))
+    cfg = Point2PoseConfig()
+    model = Point2Pose(cfg)
+    P, H, X = torch.randn(32, 4, 256, 3, generator=g) * 0.3, torch.randn(32, 3, 24, 9, generator=g) * 0.2, torch.randn(32, 24, 9, generator=g) * 0.2
+    with torch.inference_mode():
+        f1, a1, x1 = model.encode(P[:1], H[:1]), H[:1, -1], X[:1]
+        timeit("one denoiser call (J and R), B = 1", "m.denoise(x, f, 5, a)", m=model, x=x1, f=f1, a=a1)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr)
+
+    def step(generative):
+        model.cfg.generative = generative
+        opt.zero_grad(set_to_none=True)
+        model.loss(P, H, X, generator=g).backward()
+        opt.step()
+    for gen in ("cfm", "dm"):
+        timeit(f"training step B=32 T=4 N=256 J=24, fwd + bwd + AdamW ({gen})", "step(gen)", step=step, gen=gen)

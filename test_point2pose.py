@@ -310,6 +310,9 @@ def test_rotation_denoiser_residual_flag_adds_the_noisy_rotations():
 def test_history_residual_adds_the_gated_last_history_pose():
     model = Point2Pose(Point2PoseConfig(**SMALL))
     P, H, X = batch(2, 4, 64)
+    assert torch.equal(model.anchor(H), 2 * H[:, -1] - H[:, -2])         # constant-velocity extrapolation
+    assert torch.equal(Point2Pose(Point2PoseConfig(history_residual="last", **SMALL)).anchor(H), H[:, -1])
+    assert Point2Pose(Point2PoseConfig(history_residual="none", **SMALL)).anchor(H) is None
     f_px = model.encode(P, H)
     plain = model.denoise(X, f_px, 3)
     gate = model.gate_weight(f_px)                                # (B, J, 1)
@@ -373,9 +376,10 @@ def test_same_seed_same_samples_different_seed_different_samples():
 
 
 def overfit(generative, ds, steps=300):
-    """One fixed batch of 8 windows of the tiny toy set, default model, AdamW at 1e-3 (the run is short)."""
+    """One fixed batch of 8 windows of the tiny toy set, default model without the history augmentation (a
+    regulariser whose noise histories would set the loss floor), AdamW at 1e-3 (the run is short)."""
     torch.manual_seed(0)
-    model = Point2Pose(Point2PoseConfig(generative=generative))
+    model = Point2Pose(Point2PoseConfig(generative=generative, history_noise_p=0.0, history_jitter=0.0))
     items = [ds[int(k)] for k in np.linspace(0, len(ds) - 1, 8).round()]
     P, H, X = (torch.stack([it[key] for it in items]) for key in ("points", "history", "target"))
     g = torch.Generator().manual_seed(3)
