@@ -115,10 +115,12 @@ def farthest_point_sample(points, n):
     idx = torch.empty(B, n, dtype=torch.long, device=points.device)
     dist = torch.full((B, N), float("inf"), dtype=points.dtype, device=points.device)
     far = torch.zeros(B, 1, dtype=torch.long, device=points.device)
+    diff, d = torch.empty_like(pt), torch.empty_like(dist)               # reused: the loop is op-bound
     for k in range(n):
         idx[:, k:k + 1] = far
-        centre = pt.gather(2, far[None].expand(3, B, 1))                  # (3, B, 1)
-        torch.minimum(dist, (pt - centre).square_().sum(0), out=dist)
+        torch.sub(pt, pt.gather(2, far[None].expand(3, B, 1)), out=diff)  # (3, B, N) minus the last centre
+        torch.sum(diff.square_(), 0, out=d)
+        torch.minimum(dist, d, out=dist)
         far = _argmax_rows(dist)                                          # first maximal index on ties
     return idx
 
@@ -736,7 +738,7 @@ if __name__ == "__main__":
         torch.set_num_threads(args.threads)
 
     def timeit(label, stmt, **env):
-        t = benchmark.Timer(stmt, globals=env).blocked_autorange(min_run_time=2.0)
+        t = benchmark.Timer(stmt, globals=env, num_threads=torch.get_num_threads()).blocked_autorange(min_run_time=2.0)
         print(f"{label:<58} {t.median * 1e3:8.3f} ms (median of {len(t.times)} blocks)")
 
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
