@@ -473,8 +473,7 @@ def main(argv=None):
                                                     size=args.data_size or run.get("data_size", "default"),
                                                     root=args.data_root)
         report["bench"] = bench(model, ds, args.bench_frames, device)
-        if not args.ckpt:
-            return _write_json(args, report)
+        return _write_json(args, report)
 
     summary, res, seqs = ev(args.history, args.init, args.infer_frames, args.points, args.noise)
     T1 = args.infer_frames or cfg.T
