@@ -63,6 +63,7 @@ class Point2PoseConfig:
     no_pose_point: bool = False         # (e) w/o pose-point feature encoder: F_px = Duplicate(F_p^st, J)
     joint_denoiser: bool = False        # (f) one denoiser for [J; R] instead of the factorized pair
     pc_last_frame_only: bool = False    # tab:supp_ablation: the point cloud encoder sees only the last frame
+    joint_point_attn: bool = False      # not in the paper: F_p per joint by attention into the point tokens
     regression: bool = False            # non-generative baseline: same encoders, X regressed in one pass
     # optimisation (subsec:exp_imple, sec:supp_exp_detail)
     lr: float = 5e-4                    # AdamW rate, halved after 2/3 of the epochs; the paper: 1e-4 over 20-30 epochs
@@ -278,6 +279,7 @@ class PointEncoder(nn.Module):
         self.head = nn.Sequential(nn.LayerNorm(cfg.d_model), nn.Linear(cfg.d_model, cfg.k_p))
 
     def forward(self, points):
+        """-> F_p^st (B, k_p) and the attended tokens (B, T' G', d) (for joint_point_attn)."""
         cfg = self.cfg
         B, T, N, _ = points.shape
         G, M = min(cfg.G, N), cfg.M
@@ -306,7 +308,8 @@ class PointEncoder(nn.Module):
             x = x.mean(2, keepdim=True)
         else:
             x = self.spatial(x.reshape(B * T_, G, -1)).view(B, T_, G, -1)  # attention over G, per frame
-        return self.head(maxpool(x.flatten(1, 2), 1))                              # F_p^st (B, k_p)
+        tokens = x.flatten(1, 2)                                          # (B, T*G, d)
+        return self.head(maxpool(tokens, 1)), tokens                      # F_p^st (B, k_p), tokens
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -549,6 +552,11 @@ class Point2Pose(nn.Module):
         self.point_encoder = PointEncoder(cfg)
         self.history_encoder = None if cfg.no_pose_point else PoseHistoryEncoder(cfg)
         k_px = cfg.k_p + (0 if cfg.no_pose_point else cfg.k_x)
+        if cfg.joint_point_attn:                                          # queries: joint j's F_x and a joint vector
+            self.joint_query = nn.Linear(cfg.k_x if not cfg.no_pose_point else cfg.k_p, cfg.d_model)
+            self.joint_pos = nn.Parameter(torch.randn(cfg.J, cfg.d_model) * 0.02)
+            self.joint_point = AttnBlock(cfg.d_model, cfg.n_head)
+            self.joint_point_out = nn.Linear(cfg.d_model, cfg.k_p)
         if cfg.joint_denoiser:                                            # ablation (f)
             self.denoiser_X = Denoiser(cfg, 9, k_px, residual=False)
         else:
@@ -582,10 +590,13 @@ class Point2Pose(nn.Module):
         Ablation (e) drops F_x: F_px = Duplicate(F_p^st, J)."""
         if self.cfg.pc_last_frame_only:                                   # tab:supp_ablation
             points = points[:, -1:]
-        f_p = self.point_encoder(points)[:, None].expand(-1, self.cfg.J, -1)   # (B, J, k_p)
-        if self.history_encoder is None:
-            return f_p
-        return torch.cat([self.history_encoder(history), f_p], -1)
+        f_p_st, tokens = self.point_encoder(points)
+        f_p = f_p_st[:, None].expand(-1, self.cfg.J, -1)                   # Duplicate(F_p^st, J): (B, J, k_p)
+        f_x = None if self.history_encoder is None else self.history_encoder(history)   # (B, J, k_x)
+        if self.cfg.joint_point_attn:                                     # each joint reads the point tokens
+            q = self.joint_query(f_p if f_x is None else f_x) + self.joint_pos
+            f_p = f_p + self.joint_point_out(self.joint_point(q, tokens))
+        return f_p if f_x is None else torch.cat([f_x, f_p], -1)
 
     def denoise(self, x_noisy, f_px, i, anchor=None):
         """eq:denoising_coord_rotation, eq:denoising_overview: J_pred = f_J(J_noisy, F_px, e_i, e_J), then

@@ -274,7 +274,7 @@ def test_shapes_through_encode_denoise_loss_sample(T, N):
 
 
 ABLATIONS = ["no_global", "no_local", "no_temporal_attn", "no_spatial_attn", "no_pose_point",
-             "joint_denoiser", "pc_last_frame_only", "regression"]
+             "joint_denoiser", "pc_last_frame_only", "regression", "joint_point_attn"]
 
 
 @pytest.mark.parametrize("flag", ABLATIONS)
