@@ -612,10 +612,9 @@ class Point2Pose(nn.Module):
         the points (training replaces 10% of the histories with noise, history_noise_p)."""
         i = torch.as_tensor(i, device=x_noisy.device).expand(x_noisy.shape[0])
         e = embeddings(i, self.cfg.J)                                     # (B, J, 6)
-        skip = 0.0 if anchor is None else self.gate_weight(f_px) * anchor   # (B, J, 9)
+        skip = torch.zeros_like(x_noisy) if anchor is None else self.gate_weight(f_px) * anchor  # (B, J, 9)
         if self.cfg.joint_denoiser:
             return skip + self.denoiser_X(x_noisy, f_px, e)
-        skip = skip if anchor is not None else torch.zeros_like(x_noisy)
         j_pred = skip[..., :3] + self.denoiser_J(x_noisy[..., :3], f_px, e)
         r_pred = skip[..., 3:] + self.denoiser_R(x_noisy[..., 3:], torch.cat([j_pred, f_px], -1), e)
         return torch.cat([j_pred, r_pred], -1)
