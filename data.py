@@ -17,6 +17,7 @@ T frames of a window, N points, J joints, H x W depth-map pixels.
 
 import argparse
 import math
+import multiprocessing as mp
 import os
 import sys
 import time
@@ -72,11 +73,8 @@ def forward_kinematics(local_R, root_trans, offsets, parents=PARENTS, return_glo
     G = np.empty_like(local_R)                                     # (F, J, 3, 3)
     P = np.empty(local_R.shape[:2] + (3,))                         # (F, J, 3)
     for j, p in enumerate(parents):
-        if p < 0:
-            G[:, j], P[:, j] = local_R[:, j], root_trans
-        else:
-            G[:, j] = G[:, p] @ local_R[:, j]
-            P[:, j] = P[:, p] + G[:, p] @ offsets[j]
+        G[:, j] = local_R[:, j] if p < 0 else G[:, p] @ local_R[:, j]
+        P[:, j] = root_trans if p < 0 else P[:, p] + G[:, p] @ offsets[j]
     return (P, G) if return_global else P
 
 
@@ -96,8 +94,7 @@ def _standing(offsets, radii, scale, local_R=None):
     """(lowest point, highest point) of the body with the root at the origin, per frame."""
     local_R = np.broadcast_to(np.eye(3), (1, J, 3, 3)) if local_R is None else local_R
     P, G = forward_kinematics(local_R, np.zeros((len(local_R), 3)), offsets, return_global=True)
-    ends = capsule_ends(P, G, scale)                               # (F, C, 2, 3)
-    z = ends[..., 2]
+    z = capsule_ends(P, G, scale)[..., 2]                          # (F, C, 2)
     return (z - radii[:, None]).min((1, 2)), (z + radii[:, None]).max((1, 2))
 
 
@@ -110,8 +107,7 @@ def make_subject(sid):
     off[16:] *= arm
     off[[3, 6, 9, 12]] *= torso
     off[[1, 2, 13, 14, 16, 17], 0] *= width
-    thick = rng.uniform(0.85, 1.25)
-    radii = np.array([c[4] for c in CAPSULES]) * thick
+    radii = np.array([c[4] for c in CAPSULES]) * rng.uniform(0.85, 1.25)   # limb thickness
     lo, hi = _standing(off, radii, 1.0)
     s = HEIGHTS_CM[sid - 1] / 100 / (hi - lo)[0]                  # scale to the exact height
     return dict(sid=sid, height=HEIGHTS_CM[sid - 1] / 100, offsets=off * s, radii=radii * s, scale=s)
@@ -119,12 +115,9 @@ def make_subject(sid):
 
 def capsule_ends(P, G, scale):
     """Capsule end points (F, C, 2, 3) from joints P (F, J, 3) and global rotations G (F, J, 3, 3)."""
-    out = []
-    for a, oa, b, ob, _ in CAPSULES:
-        ea = P[:, a] + G[:, a] @ (np.array(oa, float) * scale)
-        eb = P[:, b] + G[:, b] @ (np.array(ob, float) * scale)
-        out.append(np.stack([ea, eb], 1))
-    return np.stack(out, 1)
+    def end(j, o):                                                  # a point fixed in joint j's frame
+        return P[:, j] + G[:, j] @ (np.array(o, float) * scale)
+    return np.stack([np.stack([end(a, oa), end(b, ob)], 1) for a, oa, b, ob, _ in CAPSULES], 1)
 
 
 # -----------------------------------------------------------------------------
@@ -136,23 +129,20 @@ ACTIONS = ("t_pose", "a_pose", "attention", "walking_in_place", "throwing", "upp
            "boxing_while_running")
 FPS_HZ = 30
 
-# joint limits (rx, ry, rz) for the left side, mirrored for the right; everything else within +-0.7 rad
+# joint limits (rx, ry, rz) for the left side, mirrored for the right; root, collar, shoulder, wrist free,
+# everything else within +-0.7 rad
 _LIMITS = np.tile(np.array([[-0.7, 0.7]]), (J, 3, 1))
-_LIMITS[0] = [-math.pi, math.pi]
-for _j in (13, 16, 18, 20):                                        # collar, shoulder, elbow, wrist
-    _LIMITS[_j] = [-math.pi, math.pi]
+_LIMITS[[0, 13, 16, 20]] = [-math.pi, math.pi]
 _LIMITS[1] = [[-2.0, 0.8], [-1.0, 0.4], [-0.6, 0.6]]               # hip: flexion is -rx, abduction is -ry
 _LIMITS[4] = [[0.0, 2.5], [-0.1, 0.1], [-0.1, 0.1]]                # knee
 _LIMITS[18] = [[-0.3, 0.3], [-0.3, 0.3], [-2.6, 0.05]]             # elbow: flexion is -rz
 for _l, _r in LR_PAIRS:
-    _LIMITS[_r] = _LIMITS[_l] * [[1, 1], [-1, -1], [-1, -1]]
-    _LIMITS[_r] = np.sort(_LIMITS[_r], -1)
+    _LIMITS[_r] = np.sort(_LIMITS[_l] * [[1, 1], [-1, -1], [-1, -1]], -1)
 
 
 def _bump(u, a, b):
     """A smooth bump on phase u in [0, 1): 0 outside [a, b], 1 at its middle."""
-    x = np.clip((u - a) / (b - a), 0, 1)
-    return np.sin(np.pi * x) ** 2
+    return np.sin(np.pi * np.clip((u - a) / (b - a), 0, 1)) ** 2
 
 
 def _motion_angles(action, t, rng, amp):
@@ -162,20 +152,19 @@ def _motion_angles(action, t, rng, amp):
     A, xy, yaw, lift = np.zeros((F, J, 3)), np.zeros((F, 2)), np.zeros(F), np.zeros(F)
     L, R = 0, 1
 
-    def f(x):
-        return np.broadcast_to(x, t.shape)
+    def add(j, rx, ry, rz):                                         # A[:, j] += (rx, ry, rz), each a scalar or (F,)
+        A[:, j] += np.stack(np.broadcast_arrays(rx, ry, rz, t)[:3], -1)
 
-    def side(s, name, rx=0.0, ry=0.0, rz=0.0):                     # add to a joint on side s, mirrored for the right
-        j = JOINT_NAMES.index(("left_" if s == L else "right_") + name)
+    def side(s, name, rx=0.0, ry=0.0, rz=0.0):                     # joint `name` on side s, mirrored for the right
         m = 1 if s == L else -1
-        A[:, j] += np.stack([f(rx), m * f(ry), m * f(rz)], -1)
+        add(JOINT_NAMES.index(("left_", "right_")[s] + name), rx, m * ry, m * rz)
 
     def both(name, **k):
         side(L, name, **k), side(R, name, **k)
 
-    def spine(rx=0.0, ry=0.0, rz=0.0):
-        for j in (3, 6, 9):                                         # spread over spine1..3
-            A[:, j] += np.stack([f(rx), f(ry), f(rz)], -1) / 3
+    def spine(rx=0.0, ry=0.0, rz=0.0):                              # spread over spine1..3
+        for j in (3, 6, 9):
+            add(j, rx / 3, ry / 3, rz / 3)
 
     def run_gait(w, a, lean=0.15, arms=True):
         s = np.sin(w * t)
@@ -183,8 +172,7 @@ def _motion_angles(action, t, rng, amp):
             side(k, "hip", rx=-0.1 - 0.6 * a * sg * s)
             side(k, "knee", rx=0.35 + 0.9 * a * np.clip(np.sin(w * t + sg * np.pi / 2), 0, 1) ** 1.5)
             if arms:
-                side(k, "shoulder", rx=0.5 * a * sg * s, ry=1.3)
-                side(k, "elbow", rz=-1.4)
+                side(k, "shoulder", rx=0.5 * a * sg * s, ry=1.3), side(k, "elbow", rz=-1.4)
         spine(rx=lean * 3)
         return 0.04 * np.sin(2 * w * t) ** 2                        # bounce
 
@@ -199,14 +187,12 @@ def _motion_angles(action, t, rng, amp):
         for k, sg in ((L, 1), (R, -1)):
             side(k, "hip", rx=-0.6 * amp * np.clip(sg * s, 0, 1))
             side(k, "knee", rx=1.1 * amp * np.clip(sg * s, 0, 1))
-            side(k, "shoulder", rx=0.35 * amp * sg * s, ry=1.35)
-            side(k, "elbow", rz=-0.3)
+            side(k, "shoulder", rx=0.35 * amp * sg * s, ry=1.35), side(k, "elbow", rz=-0.3)
     elif action == "throwing":
         u = (0.45 * t) % 1.0
         wind, rel = _bump(u, 0.05, 0.55), _bump(u, 0.45, 0.85)
         side(R, "shoulder", rx=0.9 * wind - 1.0 * rel, ry=1.4 - 1.8 * amp * wind - 0.6 * rel)
-        side(R, "elbow", rz=-1.6 * wind - 0.2)
-        side(L, "shoulder", rx=-0.6 * wind, ry=1.2 - 0.5 * wind)
+        side(R, "elbow", rz=-1.6 * wind - 0.2), side(L, "shoulder", rx=-0.6 * wind, ry=1.2 - 0.5 * wind)
         spine(rz=-0.5 * wind + 0.5 * rel, rx=0.3 * rel)
         side(L, "hip", rx=-0.4 * rel), side(L, "knee", rx=0.5 * rel)
     elif action == "upper_body_t_pose_rotate":
@@ -216,8 +202,7 @@ def _motion_angles(action, t, rng, amp):
     elif action == "kick":
         u = (0.5 * t) % 1.0
         chamber, ext = _bump(u, 0.05, 0.6), _bump(u, 0.2, 0.6)
-        side(R, "hip", rx=-1.4 * amp * chamber)
-        side(R, "knee", rx=1.6 * chamber - 1.3 * ext)
+        side(R, "hip", rx=-1.4 * amp * chamber), side(R, "knee", rx=1.6 * chamber - 1.3 * ext)
         both("shoulder", ry=1.0, rz=-0.6), both("elbow", rz=-1.6)
         spine(rx=-0.2 * chamber)
     elif action in ("boxing", "boxing_while_running"):
@@ -228,8 +213,7 @@ def _motion_angles(action, t, rng, amp):
             both("knee", rx=0.35), side(L, "hip", rx=-0.3), side(R, "hip", rx=0.05)
         for k, ph in ((L, 0.0), (R, np.pi)):                        # guard, then alternating punches
             p = np.clip(np.sin(0.8 * w0 * t + ph), 0, 1) ** 2 * amp
-            side(k, "shoulder", ry=1.1 - 0.9 * p, rz=-0.9 - 0.5 * p)
-            side(k, "elbow", rz=-2.1 + 1.9 * p)
+            side(k, "shoulder", ry=1.1 - 0.9 * p, rz=-0.9 - 0.5 * p), side(k, "elbow", rz=-2.1 + 1.9 * p)
         spine(rz=0.3 * np.sin(0.8 * w0 * t))
     elif action == "sit_to_stand":
         c = (0.5 - 0.5 * np.cos(0.25 * w0 * t)) * amp               # 1 = seated
@@ -272,14 +256,12 @@ def _motion_angles(action, t, rng, amp):
         spine(rx=0.35 * c), both("shoulder", rx=-1.5 * c, ry=1.45), both("elbow", rz=-0.1)
         xy[:, 1] = -0.15 * np.sin(0.25 * w0 * t)
     elif action == "running_straight":
-        v = 1.6 * amp
         lift += run_gait(1.4 * w0, amp)
-        xy[:, 1] = -v * (t - t.mean())                              # along the facing direction (-y)
+        xy[:, 1] = -1.6 * amp * (t - t.mean())                      # along the facing direction (-y)
     elif action == "running_circle":
         lift += run_gait(1.4 * w0, amp)
-        r, om = 0.8, 1.5 * amp
-        a = om * (t - t[0]) + rng.uniform(0, 2 * np.pi)
-        xy[:] = r * np.stack([np.cos(a), np.sin(a)], -1)
+        a = 1.5 * amp * (t - t[0]) + rng.uniform(0, 2 * np.pi)      # a circle of radius 0.8 m
+        xy[:] = 0.8 * np.stack([np.cos(a), np.sin(a)], -1)
         yaw += a + np.pi
         A[:, 0, 1] += -0.3                                          # lean into the turn
     else:
@@ -295,16 +277,14 @@ def make_motion(action, subject, rep, n_frames, seed=0, fps=FPS_HZ):
     speed, amp = rng.uniform(0.85, 1.15), rng.uniform(0.85, 1.1)
     t = (rng.uniform(0, 10) + np.arange(n_frames) / fps) * speed   # a random phase of the cycle
     A, xy, yaw, lift = _motion_angles(action, t, rng, amp)
-    # smooth per-joint variation: a static offset plus a slow drift
+    # smooth per-joint variation: a static offset plus a slow drift, less for the root's tilt
     fr = rng.uniform(0.1, 0.5, (J, 3))
     dA = rng.normal(0, 0.025, (J, 3)) + 0.03 * np.sin(2 * np.pi * fr * t[:, None, None] + rng.uniform(0, 6, (J, 3)))
-    dA[:, 0] *= 0.5                                                 # (F, J, 3), less for the root's tilt
-    A = A + dA
-    A = np.clip(A, _LIMITS[..., 0], _LIMITS[..., 1])
+    dA[:, 0] *= 0.5                                                 # (F, J, 3)
+    A = np.clip(A + dA, _LIMITS[..., 0], _LIMITS[..., 1])
     heading = rep * np.pi / 2 + rng.uniform(-0.25, 0.25)
     local_R = euler_to_matrix(A)
-    Rz = euler_to_matrix(np.stack([0 * yaw, 0 * yaw, yaw + heading], -1))
-    local_R[:, 0] = Rz @ local_R[:, 0]
+    local_R[:, 0] = euler_to_matrix(np.stack([0 * yaw, 0 * yaw, yaw + heading], -1)) @ local_R[:, 0]
     c, s = np.cos(heading), np.sin(heading)
     root = np.zeros((n_frames, 3))
     root[:, 0] = c * xy[:, 0] - s * xy[:, 1] + rng.uniform(-0.25, 0.25)
@@ -325,9 +305,12 @@ def make_sensors(scale=0.5):
     """Four sensors at the ceiling corners (2.5 m high) looking at the studio's centre. Intrinsics K are those of
     a 320 x 240 sensor (fx = fy = 250 px, a 65 x 51 degree field of view) scaled by `scale`; T_ext (4, 4) maps
     sensor coordinates (OpenCV: x right, y down, z forward) to the world. Return a list of dicts with K, T_ext,
-    H, W, the pixels' rays and the reference depth map of the empty studio."""
+    H, W, rays (H*W, 3) (the world directions of the pixels' centres, with unit depth along the optical axis) and
+    ref_depth (H, W), the depth map D_ref of the empty studio."""
     W, H = int(round(320 * scale)), int(round(240 * scale))
     K = np.array([[250 * scale, 0, W / 2], [0, 250 * scale, H / 2], [0, 0, 1]])
+    v, u = np.mgrid[0:H, 0:W]
+    d = np.stack([(u + 0.5 - K[0, 2]) / K[0, 0], (v + 0.5 - K[1, 2]) / K[1, 1], np.ones(u.shape)], -1)  # (H, W, 3)
     sensors = []
     for cx, cy in ((1.9, 1.9), (-1.9, 1.9), (-1.9, -1.9), (1.9, -1.9)):
         C = np.array([cx, cy, 2.5])
@@ -337,33 +320,18 @@ def make_sensors(scale=0.5):
         x /= np.linalg.norm(x)
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = np.stack([x, np.cross(z, x), z], 1), C
-        s = dict(K=K, T_ext=T, H=H, W=W)
-        s["rays"] = pixel_rays(s)                                   # (H*W, 3) world, unit depth along the optical axis
-        s["ref_depth"] = room_depth(C, s["rays"]).reshape(H, W)    # the empty studio, D_ref
-        sensors.append(s)
+        rays = d.reshape(-1, 3) @ T[:3, :3].T
+        with np.errstate(divide="ignore"):                          # the first floor/wall/ceiling hit, analytically
+            t = np.where(rays > 0, (ROOM[:, 1] - C) / rays, (ROOM[:, 0] - C) / rays)
+        ref = np.where(np.isfinite(t) & (t > 0), t, np.inf).min(1).reshape(H, W)
+        sensors.append(dict(K=K, T_ext=T, H=H, W=W, rays=rays, ref_depth=ref))
     return sensors
 
 
-def pixel_rays(s):
-    """World directions (H*W, 3) of the pixels' rays through their centres, with unit depth (z = 1 in the sensor)."""
-    v, u = np.mgrid[0:s["H"], 0:s["W"]]
-    K = s["K"]
-    d = np.stack([(u + 0.5 - K[0, 2]) / K[0, 0], (v + 0.5 - K[1, 2]) / K[1, 1], np.ones(u.shape)], -1)
-    return d.reshape(-1, 3) @ s["T_ext"][:3, :3].T
-
-
-def room_depth(C, rays):
-    """Depth (along the optical axis) of the first floor/wall/ceiling hit, analytically: rays (R, 3) -> (R,)."""
-    with np.errstate(divide="ignore"):
-        t = np.where(rays > 0, (ROOM[:, 1] - C) / rays, (ROOM[:, 0] - C) / rays)
-    return np.where(np.isfinite(t) & (t > 0), t, np.inf).min(1)
-
-
 def ray_capsules(C, rays, ends, radii):
-    """Ray parameter of the first hit of rays C + t d (rays (R, 3), one origin C) on capsules ends (K, 2, 3),
-    radii (K,) (inf on a miss); t is the depth along the optical axis since each ray has unit z in the sensor
-    frame. Ray-capsule intersection in closed form (cylinder, else the nearer end's sphere); dot products with
-    the common origin are matrix products, so the (R, K) work is a few elementwise operations."""
+    """Depth of the first hit of rays C + t d (rays (R, 3) with unit depth, one origin C) on capsules ends (K, 2, 3),
+    radii (K,), inf on a miss: cylinder, else the nearer end's sphere, in closed form. Dot products with the
+    common origin are matrix products, so the (R, K) work is a few elementwise operations."""
     n = np.linalg.norm(rays, axis=1)
     rd = rays / n[:, None]                                          # (R, 3) unit directions
     pa, pb = ends[:, 0], ends[:, 1]                                 # (K, 3)
@@ -383,18 +351,16 @@ def ray_capsules(C, rays, ends, radii):
         bc = np.where(cap_a, rdoa, rdob)                            # the end caps
         hc = bc ** 2 - np.where(cap_a, oaoa, obob) + r2
         t = np.where(body, t, np.where(hc >= 0, -bc - np.sqrt(hc), np.inf))
-    t = np.where(t > 0, t, np.inf).min(1)
-    return t / n
+    return np.where(t > 0, t, np.inf).min(1) / n
 
 
 def render_depth(sensor, ends, radii, rng, noise=0.004, stray=0.001, edge=0.2):
-    """A noisy iToF depth map of the body (capsules ends (K, 2, 3)) in the studio, with self-occlusion.
-    Rays are cast only inside the body's projected bounding box. Noise: Gaussian (`noise` m), stray pixels
-    (a fraction `stray` of random depths), mixed pixels on a fraction `edge` of the silhouette's edge
-    (depth between the body's and the wall's). Return depth (H, W), clean depth (H, W), body mask (H, W)."""
-    H, W, K, T = sensor["H"], sensor["W"], sensor["K"], sensor["T_ext"]
+    """A noisy iToF depth map of the body (capsules ends (K, 2, 3)) in the studio, with self-occlusion; rays are
+    cast only inside the body's projected bounding box. Noise: Gaussian (`noise` m), stray pixels (a fraction
+    `stray` of random depths), mixed pixels on a fraction `edge` of the silhouette's edge (depth between the
+    body's and the wall's). Return depth (H, W), clean depth (H, W), body mask (H, W)."""
+    H, W, K, T, ref = sensor["H"], sensor["W"], sensor["K"], sensor["T_ext"], sensor["ref_depth"]
     C = T[:3, 3]
-    ref = sensor["ref_depth"]
     clean, mask = ref.copy(), np.zeros((H, W), bool)
     pc = (ends.reshape(-1, 3) - C) @ T[:3, :3]                      # capsule ends in the sensor frame
     z = np.maximum(pc[:, 2], 0.1)
@@ -405,18 +371,17 @@ def render_depth(sensor, ends, radii, rng, noise=0.004, stray=0.001, edge=0.2):
     if u1 > u0 and v1 > v0:
         idx = (np.arange(v0, v1)[:, None] * W + np.arange(u0, u1)[None]).reshape(-1)
         t = ray_capsules(C, sensor["rays"][idx], ends, radii)
-        hit = t < ref.reshape(-1)[idx]
-        clean.reshape(-1)[idx[hit]] = t[hit]
-        mask.reshape(-1)[idx[hit]] = True
+        hit = t < ref.flat[idx]
+        clean.flat[idx[hit]] = t[hit]
+        mask.flat[idx[hit]] = True
     depth = clean + rng.normal(0, noise, (H, W))
     m = np.pad(mask, 1)
-    inner = mask & ~(m[:-2, 1:-1] & m[2:, 1:-1] & m[1:-1, :-2] & m[1:-1, 2:])  # the silhouette's inner edge
-    mixed = np.flatnonzero(inner)
+    mixed = np.flatnonzero(mask & ~(m[:-2, 1:-1] & m[2:, 1:-1] & m[1:-1, :-2] & m[1:-1, 2:]))  # the inner edge
     mixed = mixed[rng.random(len(mixed)) < edge]
     w = rng.random(len(mixed))
-    depth.reshape(-1)[mixed] = w * clean.reshape(-1)[mixed] + (1 - w) * ref.reshape(-1)[mixed]
+    depth.flat[mixed] = w * clean.flat[mixed] + (1 - w) * ref.flat[mixed]
     s = rng.choice(H * W, rng.binomial(H * W, stray), replace=False)
-    depth.reshape(-1)[s] = rng.uniform(0.3, 6.0, len(s))
+    depth.flat[s] = rng.uniform(0.3, 6.0, len(s))
     return depth, clean, mask
 
 
@@ -439,11 +404,8 @@ def connected_components(n, i, j):
         new = lab.copy()
         np.minimum.at(new, i, lab[j])
         np.minimum.at(new, j, lab[i])
-        while True:                                                 # pointer jumping
-            nxt = new[new]
-            if (nxt == new).all():
-                break
-            new = nxt
+        while (new[new] != new).any():                              # pointer jumping
+            new = new[new]
         if (new == lab).all():
             return lab
         lab = new
@@ -469,7 +431,7 @@ def dbscan(points, eps, min_samples, dist=None):
     i, j = np.divmod(np.flatnonzero(d <= eps), N)                   # neighbour pairs, (i, i) included
     core = np.bincount(i, minlength=N) >= min_samples
     cc = core[i] & core[j]
-    comp = connected_components(N, i[cc], j[cc])
+    comp = connected_components(N, i[cc], j[cc])                    # a cluster's label: its lowest core index
     labels[core] = comp[core]
     b = ~core[i] & core[j]                                          # border point i next to core point j
     if b.any():
@@ -477,10 +439,9 @@ def dbscan(points, eps, min_samples, dist=None):
         order = np.lexsort((d[bi, bj], bi))                         # nearest core neighbour first for each bi
         first = np.r_[True, bi[order][1:] != bi[order][:-1]]
         labels[bi[order][first]] = comp[bj[order][first]]
-    ids = np.unique(labels[core])                                   # smallest core index first
-    remap = np.full(N, -1)
-    remap[ids] = np.arange(len(ids))
-    return np.where(labels >= 0, remap[np.maximum(labels, 0)], -1)
+    found = labels >= 0
+    labels[found] = np.unique(labels[found], return_inverse=True)[1]  # renumbered 0, 1, ... in that order
+    return labels
 
 
 def statistical_outlier_removal(points, k=16, std_ratio=2.0, dist=None):
@@ -499,7 +460,7 @@ def _pixel_components(mask):
     """8-connected components of a boolean image: (pixel indices (M,), labels (M,))."""
     H, W = mask.shape
     idx = np.flatnonzero(mask)
-    lut = np.full(H * W + 1, -1)
+    lut = np.full(H * W + 1, -1)                                    # pixel -> its index in idx, -1 off the mask
     lut[idx] = np.arange(len(idx))
     v, u = np.divmod(idx, W)
     I, Jn = [], []
@@ -528,7 +489,7 @@ def segment_human(depth, ref_depth, K, T_ext, tau=0.05, eps=0.1, min_samples=5, 
         return (np.zeros((0, 3)), idx) if return_pixels else np.zeros((0, 3))
     idx = idx[lab == np.bincount(lab).argmax()]
     v, u = np.divmod(idx, D.shape[1])
-    z = D.reshape(-1)[idx]
+    z = D.flat[idx]
     P = np.stack([(u + 0.5 - K[0, 2]) / K[0, 0] * z, (v + 0.5 - K[1, 2]) / K[1, 1] * z, z], -1)
     P = P @ T_ext[:3, :3].T + T_ext[:3, 3]                         # T_ext (x, y, z, 1)^T
     dist = torch.cdist(*[torch.as_tensor(P, dtype=torch.float32)] * 2).numpy()  # float32: faster, exact enough
@@ -580,8 +541,7 @@ def gpc(points, radius=0.1, lam=3.0, n_c=10, k=8, margin=0.1):
     d = pairwise_distances(points[ai])[star[ai]]                    # (|C_i*|, |alive|)
     nn = ai[np.argpartition(d, min(k, len(ai) - 1), axis=1)[:, :k + 1]].reshape(-1)  # kNN, itself included
     nn = nn[(np.abs(z[nn]) > M1) & (np.abs(z[nn]) < M2)]
-    reach = np.unique(lab[nn])
-    return alive & np.isin(lab, reach)
+    return alive & np.isin(lab, np.unique(lab[nn]))
 
 
 # -----------------------------------------------------------------------------
@@ -607,45 +567,35 @@ def pose_vector(joints, local_R):
     return np.concatenate([joints - joints[:, :1], rotation_6d(local_R)], -1).astype(np.float32)
 
 
-def render_sequence(subject, action, rep, n_frames, sensors, views=(0, 1, 2, 3), seed=0):
-    """Simulate one take: the motion, then per sensor in `views` and per frame a depth map and its segmented
-    cloud. Each sensor has its own random stream, so a view's clouds do not depend on which others are built.
-    Return local_R (F, J, 3, 3), joints (F, J, 3), clouds (a list over frames of lists over views of (n, 3))."""
-    local_R, root, P, G = make_motion(action, subject, rep, n_frames, seed)
-    ends = capsule_ends(P, G, subject["scale"])                    # (F, C, 2, 3)
-    clouds = [[] for _ in range(n_frames)]
-    for v in views:
-        rng = np.random.default_rng([seed, subject["sid"], ACTIONS.index(action), rep, v])
-        s = sensors[v]
-        for f in range(n_frames):
-            depth, _, _ = render_depth(s, ends[f], subject["radii"], rng)
-            clouds[f].append(segment_human(depth, s["ref_depth"], s["K"], s["T_ext"]).astype(np.float32))
-    return local_R, P, clouds
-
-
 def _build_job(args):
+    """One take of subject sid, action a, repetition rep: the motion, then per sensor in `views` and per frame a
+    depth map and its segmented cloud. Each sensor has its own random stream, so a view's clouds do not depend
+    on which others are built. Return sid, a, rep, local_R (F, J, 3, 3), joints (F, J, 3) and the clouds (a list
+    over frames of lists over views of (n, 3))."""
     size, seed, views, sid, a, rep = args
     torch.set_num_threads(1)                                        # one core per worker
-    cfg = SIZES[size]
-    frames = cfg["test_frames"] if sid in TEST_SUBJECTS else cfg["frames"]
-    out = render_sequence(make_subject(sid), ACTIONS[a], rep, frames, make_sensors(cfg["scale"]), views, seed)
-    return (sid, a, rep) + out
+    cfg, subject = SIZES[size], make_subject(sid)
+    sensors = make_sensors(cfg["scale"])
+    F = cfg["test_frames"] if sid in TEST_SUBJECTS else cfg["frames"]
+    local_R, _, P, G = make_motion(ACTIONS[a], subject, rep, F, seed)
+    ends = capsule_ends(P, G, subject["scale"])                    # (F, C, 2, 3)
+    clouds = [[] for _ in range(F)]
+    for v in views:
+        rng, s = np.random.default_rng([seed, sid, a, rep, v]), sensors[v]
+        for f in range(F):
+            depth, _, _ = render_depth(s, ends[f], subject["radii"], rng)
+            clouds[f].append(segment_human(depth, s["ref_depth"], s["K"], s["T_ext"]).astype(np.float32))
+    return sid, a, rep, local_R, P, clouds
 
 
 def build(size="default", seed=0, views=(0,), path=None, workers=2):
     """Build the set of `size` as seen by sensors `views` and save it as one .npz (points as int16 mm)."""
     cfg = SIZES[size]
     jobs = [(size, seed, views, s, a, r) for s in cfg["subjects"] for a in cfg["actions"] for r in range(cfg["reps"])]
-    n_frames = [cfg["test_frames"] if j[3] in TEST_SUBJECTS else cfg["frames"] for j in jobs]
-    total, done, t0 = sum(n_frames), 0, time.time()
-    seqs = []
-    if workers > 1:
-        import multiprocessing as mp
-        pool = mp.get_context("fork").Pool(workers)
-        it = pool.imap(_build_job, jobs)
-    else:
-        pool, it = None, map(_build_job, jobs)
-    for out in it:
+    total = sum(cfg["test_frames"] if job[3] in TEST_SUBJECTS else cfg["frames"] for job in jobs)
+    done, t0, seqs = 0, time.time(), []
+    pool = mp.get_context("fork").Pool(workers) if workers > 1 else None
+    for out in (map if pool is None else pool.imap)(_build_job, jobs):
         seqs.append(out)
         done += len(out[4])
         rate = done / (time.time() - t0)
@@ -654,20 +604,15 @@ def build(size="default", seed=0, views=(0,), path=None, workers=2):
     if pool is not None:
         pool.close()
     print(file=sys.stderr)
-    clouds = [c for *_, cl in seqs for frame in cl for c in frame]  # (frame, view) order
-    sizes = np.array([len(c) for c in clouds], np.int64).reshape(-1, len(views))
-    arrays = dict(
-        points=np.round(np.concatenate(clouds) * 1000).astype(np.int16),  # (P, 3) mm
-        cloud_sizes=sizes,                                          # (frames, views)
-        views=np.array(views),
-        joints=np.concatenate([s[4] for s in seqs]).astype(np.float32),
-        pose=np.concatenate([pose_vector(s[4], s[3]) for s in seqs]),
-        seq_lengths=np.array([len(s[4]) for s in seqs]), seq_subject=np.array([s[0] for s in seqs]),
-        seq_action=np.array([s[1] for s in seqs]), seq_rep=np.array([s[2] for s in seqs]),
-        build_seconds=np.array(time.time() - t0))
-    tmp = path + ".tmp.npz"
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
+    sid, act, rep, local_R, P, clouds = zip(*seqs)
+    clouds = [c for seq in clouds for frame in seq for c in frame]  # (frame, view) order
+    sizes = np.array([len(c) for c in clouds], np.int64).reshape(-1, len(views))  # (frames, views)
+    np.savez(path + ".tmp.npz", points=np.round(np.concatenate(clouds) * 1000).astype(np.int16),  # (P, 3) mm
+             cloud_sizes=sizes, views=np.array(views), joints=np.concatenate(P).astype(np.float32),
+             pose=np.concatenate([pose_vector(p, R) for p, R in zip(P, local_R)]),
+             seq_lengths=np.array([len(p) for p in P]), seq_subject=np.array(sid), seq_action=np.array(act),
+             seq_rep=np.array(rep), build_seconds=np.array(time.time() - t0))
+    os.replace(path + ".tmp.npz", path)
     print(f"built {len(seqs)} sequences, {len(sizes)} frames, {sizes.mean():.0f} points per frame and view "
           f"in {time.time() - t0:.0f} s -> {path}", file=sys.stderr)
     return path
@@ -686,10 +631,10 @@ def _subsample(clouds, N, seed):
         out[i] = np.concatenate([clouds[i], clouds[i][rng.integers(0, n[i], N - n[i])]])
     big = np.flatnonzero(n >= N)
     big = big[np.argsort(n[big], kind="stable")]                    # similar sizes batched together
-    t0, threads = time.time(), torch.get_num_threads()
+    t0, threads, loud = time.time(), torch.get_num_threads(), len(big) > 2048
     torch.set_num_threads(1)                                        # FPS's many small ops: threads only contend
     for s in range(0, len(big), 512):
-        if len(big) > 2048:
+        if loud:
             print(f"\rFPS to N = {N}: {s}/{len(big)} frames, {time.time() - t0:.0f} s", end="", file=sys.stderr)
         ids = big[s:s + 512]
         batch = np.zeros((len(ids), n[ids].max(), 3), np.float32)
@@ -699,7 +644,7 @@ def _subsample(clouds, N, seed):
         idx = farthest_point_sample(x, N)                           # (B, N); the copies are never chosen
         out[ids] = torch.gather(x, 1, idx[..., None].expand(-1, -1, 3)).numpy()
     torch.set_num_threads(threads)
-    if len(big) > 2048:
+    if loud:
         print(f"\rFPS to N = {N}: {len(big)} frames in {time.time() - t0:.0f} s", file=sys.stderr)
     return out, int((n < N).sum())
 
@@ -723,14 +668,13 @@ class WindowDataset(torch.utils.data.Dataset):
             if fps_cache:
                 np.savez(fps_cache + ".tmp.npz", points=pts, n_padded=self.n_padded)
                 os.replace(fps_cache + ".tmp.npz", fps_cache)
-        self._center = pts.mean(1)                                  # (F, 3)
-        self._points = torch.from_numpy(pts - self._center[:, None])  # (F, N, 3)
-        self._center = torch.from_numpy(self._center)
+        center = pts.mean(1)                                        # (F, 3)
+        self._points = torch.from_numpy(pts - center[:, None])      # (F, N, 3)
+        self._center = torch.from_numpy(center)
         self._pose = torch.from_numpy(np.asarray(pose, np.float32))  # (F, J, 9)
         self._start = np.r_[0, np.cumsum(seq_lengths)].astype(np.int64)
         self._seq_action, self._seq_subject, self._seq_name = list(actions), list(subjects), list(names)
-        win = np.asarray(seq_lengths) - T + 1                       # windows per sequence
-        self._win_start = np.r_[0, np.cumsum(win)]
+        self._win_start = np.r_[0, np.cumsum(np.asarray(seq_lengths) - T + 1)]  # first window of each sequence
         if self.n_padded:
             print(f"{type(self).__name__}: {self.n_padded} of {len(clouds)} frames had fewer than N = {N} points "
                   f"(padded by resampling)", file=sys.stderr)
@@ -784,26 +728,17 @@ class ToyMVPose3D(WindowDataset):
             build(size, seed, views, path, workers)
         with np.load(path, allow_pickle=False) as f:
             z = dict(f)                                             # read each array once
-        nv = len(views)
-        subj = TRAIN_SUBJECTS if split == "train" else TEST_SUBJECTS
-        lengths, sizes = z["seq_lengths"], z["cloud_sizes"]
-        pts = z["points"].astype(np.float32) / 1000
-        ends = np.cumsum(sizes.reshape(-1))
-        per = np.split(pts, ends[:-1])                              # (frame, view) clouds
-        fstart = np.r_[0, np.cumsum(lengths)]
-        clouds, pose, keep = [], [], []
-        for s in range(len(lengths)):
-            if z["seq_subject"][s] not in subj:
-                continue
-            keep.append(s)
-            for f in range(fstart[s], fstart[s + 1]):
-                clouds.append(np.concatenate(per[nv * f:nv * f + nv]))
-            pose.append(z["pose"][fstart[s]:fstart[s + 1]])
-        self._joints = np.concatenate([z["joints"][fstart[s]:fstart[s + 1]] for s in keep])
-        names = [f"S{z['seq_subject'][s]:02d}_{ACTIONS[z['seq_action'][s]]}_{z['seq_rep'][s]}" for s in keep]
-        self._setup(clouds, np.concatenate(pose), lengths[keep], [ACTIONS[z["seq_action"][s]] for s in keep],
-                    [int(z["seq_subject"][s]) for s in keep], names, PARENTS, T, N, seed,
-                    fps_cache=path[:-4] + f"_{split}_N{N}_fps.npz")
+        nv, subj, act = len(views), z["seq_subject"], z["seq_action"]
+        keep = [s for s in range(len(subj)) if subj[s] in (TRAIN_SUBJECTS if split == "train" else TEST_SUBJECTS)]
+        fstart = np.r_[0, np.cumsum(z["seq_lengths"])]
+        frames = np.concatenate([np.arange(fstart[s], fstart[s + 1]) for s in keep])   # this split's frames
+        ends = np.cumsum(z["cloud_sizes"].reshape(-1))
+        per = np.split(z["points"].astype(np.float32) / 1000, ends[:-1])   # (frame, view) clouds
+        self._joints = z["joints"][frames]
+        names = [f"S{subj[s]:02d}_{ACTIONS[act[s]]}_{z['seq_rep'][s]}" for s in keep]
+        self._setup([np.concatenate(per[nv * f:nv * f + nv]) for f in frames], z["pose"][frames],
+                    z["seq_lengths"][keep], [ACTIONS[act[s]] for s in keep], [int(subj[s]) for s in keep],
+                    names, PARENTS, T, N, seed, fps_cache=path[:-4] + f"_{split}_N{N}_fps.npz")
 
 
 # -----------------------------------------------------------------------------
@@ -827,50 +762,45 @@ class NpzSequences(WindowDataset):
         with np.load(path, allow_pickle=False) as f:
             z = dict(f)                                             # read each array once
 
-        def get(key, ndim, last=None, optional=False):
+        def get(key, ndim, last=(), optional=False):                # z[key], checked; None if optional and absent
             if key not in z:
                 if optional:
                     return None
                 raise ValueError(f"{path}: missing key {key!r}; expected layout:\n{NPZ_LAYOUT}")
             x = z[key]
-            if x.ndim != ndim or (last is not None and tuple(x.shape[-len(last):]) != last):
+            if x.ndim != ndim or x.shape[x.ndim - len(last):] != last:
                 want = ("(..., " + ", ".join(map(str, last)) + ")") if last else f"{ndim} dims"
                 raise ValueError(f"{path}: {key!r} has shape {x.shape}, expected {want}")
             if x.dtype.kind == "f" and not np.isfinite(x).all():
                 raise ValueError(f"{path}: {key!r} contains NaN or inf")
             return x
 
-        points, sizes = get("points", 2, (3,)), get("cloud_sizes", 1)
-        parents = get("parents", 1)
+        points, sizes, parents = get("points", 2, (3,)), get("cloud_sizes", 1), get("parents", 1)
         Jn = len(parents)
-        joints, seq = get("joints", 3, (Jn, 3)), get("sequence_ids", 1)
-        R = get("rotations", 4, (Jn, 3, 3), optional=True)
+        joints, seq, R = get("joints", 3, (Jn, 3)), get("sequence_ids", 1), get("rotations", 4, (Jn, 3, 3), True)
         F = len(joints)
-        for key, x in (("cloud_sizes", sizes), ("sequence_ids", seq)) + ((("rotations", R),) if R is not None else ()):
-            if len(x) != F:
+        for key, x in (("cloud_sizes", sizes), ("sequence_ids", seq), ("rotations", R)):
+            if x is not None and len(x) != F:
                 raise ValueError(f"{path}: {key!r} has {len(x)} frames, 'joints' has {F}")
         if sizes.sum() != len(points) or (sizes < 1).any():
             raise ValueError(f"{path}: 'cloud_sizes' must be >= 1 and sum to len(points) = {len(points)}, "
                              f"got sum {sizes.sum()}, min {sizes.min()}")
         if parents[0] != -1 or any(not 0 <= parents[j] < j for j in range(1, Jn)):
             raise ValueError(f"{path}: 'parents' must be -1 for joint 0 and parents[j] < j, got {parents.tolist()}")
-        change = np.flatnonzero(np.diff(seq)) + 1
-        starts = np.r_[0, change]
+        starts = np.r_[0, np.flatnonzero(np.diff(seq)) + 1]
         if len(np.unique(seq[starts])) != len(starts):
             raise ValueError(f"{path}: 'sequence_ids' must keep each sequence's frames contiguous")
         lengths = np.diff(np.r_[starts, F])
         if lengths.min() < T:
-            s = int(seq[starts[lengths.argmin()]])
-            raise ValueError(f"{path}: sequence {s} has {lengths.min()} frames, fewer than T = {T}")
+            raise ValueError(f"{path}: sequence {int(seq[starts[lengths.argmin()]])} has {lengths.min()} frames, "
+                             f"fewer than T = {T}")
         if R is None:
             print(f"NpzSequences: {path} has no 'rotations'; using identity rotations", file=sys.stderr)
             R = np.broadcast_to(np.eye(3), (F, Jn, 3, 3))
-        subj = get("subjects", 1, optional=True)
-        act = get("actions", 1, optional=True)
-        clouds = np.split(points.astype(np.float32), np.cumsum(sizes)[:-1])
+        subj, act = get("subjects", 1, optional=True), get("actions", 1, optional=True)
         self._joints = joints.astype(np.float32)
         self.actions = sorted({str(a) for a in act}) if act is not None else []
-        self._setup(clouds, pose_vector(joints, R), lengths,
+        self._setup(np.split(points.astype(np.float32), np.cumsum(sizes)[:-1]), pose_vector(joints, R), lengths,
                     [str(act[s]) if act is not None else "" for s in starts],
                     [int(subj[s]) if subj is not None else -1 for s in starts],
                     [f"seq{int(seq[s])}" for s in starts], parents, T, N, seed)
@@ -878,9 +808,6 @@ class NpzSequences(WindowDataset):
 
 # -----------------------------------------------------------------------------
 # plots
-
-PRED_COLOR, GT_COLOR = "tab:red", "tab:green"
-
 
 def plot_skeleton(ax, joints, parents, color, label=None):
     """Draw a skeleton (J, 3) on a 3D axis: a line per bone, a dot per joint."""
@@ -891,20 +818,18 @@ def plot_skeleton(ax, joints, parents, color, label=None):
     ax.scatter(*joints.T, color=color, s=6, label=label)
 
 
-def _equal_axes(ax, pts):
-    c, r = (pts.max(0) + pts.min(0)) / 2, (pts.max(0) - pts.min(0)).max() / 2 + 0.05
-    ax.set_xlim(c[0] - r, c[0] + r), ax.set_ylim(c[1] - r, c[1] + r), ax.set_zlim(c[2] - r, c[2] + r)
-    ax.set_box_aspect((1, 1, 1))
-
-
 def _draw_frame(ax, points, pred, gt, parents, title=""):
+    """The cloud (blue), the ground truth (green) and the prediction (red), on equal axes."""
     points = np.asarray(points)
     ax.scatter(*points.T, s=4, c="tab:blue", alpha=float(np.clip(400 / max(len(points), 1), 0.3, 0.8)), linewidths=0)
     if gt is not None:
-        plot_skeleton(ax, gt, parents, GT_COLOR, "ground truth")
+        plot_skeleton(ax, gt, parents, "tab:green", "ground truth")
     if pred is not None:
-        plot_skeleton(ax, pred, parents, PRED_COLOR, "prediction")
-    _equal_axes(ax, np.concatenate([np.asarray(x) for x in (points, pred, gt) if x is not None]))
+        plot_skeleton(ax, pred, parents, "tab:red", "prediction")
+    pts = np.concatenate([np.asarray(x) for x in (points, pred, gt) if x is not None])
+    c, r = (pts.max(0) + pts.min(0)) / 2, (pts.max(0) - pts.min(0)).max() / 2 + 0.05
+    ax.set_xlim(c[0] - r, c[0] + r), ax.set_ylim(c[1] - r, c[1] + r), ax.set_zlim(c[2] - r, c[2] + r)
+    ax.set_box_aspect((1, 1, 1))
     ax.set_title(title, fontsize=8)
     ax.tick_params(labelsize=5)
 
@@ -915,9 +840,8 @@ def save_prediction_png(path, frames, parents):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    n = len(frames)
-    cols = min(4, n)
-    rows = (n + cols - 1) // cols
+    cols = min(4, len(frames))
+    rows = (len(frames) + cols - 1) // cols
     fig = plt.figure(figsize=(3.2 * cols, 3.2 * rows))
     for i, fr in enumerate(frames):
         ax = fig.add_subplot(rows, cols, i + 1, projection="3d")
@@ -941,8 +865,7 @@ def save_sequence_gif(path, points_seq, pred_seq, gt_seq, parents, fps=10):
         ax.clear()
         _draw_frame(ax, points_seq[f], pred_seq[f], None if gt_seq is None else gt_seq[f], parents, f"frame {f}")
 
-    anim = FuncAnimation(fig, draw, frames=len(points_seq))
-    anim.save(path, writer=PillowWriter(fps=fps))
+    FuncAnimation(fig, draw, frames=len(points_seq)).save(path, writer=PillowWriter(fps=fps))
     plt.close(fig)
 
 
@@ -952,28 +875,24 @@ def show(path, subject=1, actions=("walking_in_place", "boxing", "jump_rotate_18
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    sub, sensors = make_subject(subject), make_sensors(SIZES["default"]["scale"])
-    fig = plt.figure(figsize=(12, 3.3 * len(actions)))
+    sub, sensors, n = make_subject(subject), make_sensors(SIZES["default"]["scale"]), len(actions)
+    fig = plt.figure(figsize=(12, 3.3 * n))
     for r, action in enumerate(actions):
-        local_R, root, P, G = make_motion(action, sub, 1, frame + 1)
-        ends = capsule_ends(P, G, sub["scale"])[frame]
-        rng = np.random.default_rng(r)
-        clouds = []
-        for v, s in enumerate(sensors):
-            depth, _, _ = render_depth(s, ends, sub["radii"], rng)
-            clouds.append(segment_human(depth, s["ref_depth"], s["K"], s["T_ext"]))
-            if v == 0:
-                ax = fig.add_subplot(len(actions), 3, 3 * r + 1)
-                im = ax.imshow(depth, cmap="viridis", vmin=1.0, vmax=5.5)
-                ax.set_title(f"{action}: sensor 0 depth (m)", fontsize=9)
-                ax.axis("off")
-                fig.colorbar(im, ax=ax, fraction=0.035)
-        ax = fig.add_subplot(len(actions), 3, 3 * r + 2, projection="3d")
+        _, _, P, G = make_motion(action, sub, 1, frame + 1)
+        ends, rng = capsule_ends(P, G, sub["scale"])[frame], np.random.default_rng(r)
+        depth = [render_depth(s, ends, sub["radii"], rng)[0] for s in sensors]
+        clouds = [segment_human(d, s["ref_depth"], s["K"], s["T_ext"]) for d, s in zip(depth, sensors)]
+        ax = fig.add_subplot(n, 3, 3 * r + 1)
+        im = ax.imshow(depth[0], cmap="viridis", vmin=1.0, vmax=5.5)
+        ax.set_title(f"{action}: sensor 0 depth (m)", fontsize=9)
+        ax.axis("off")
+        fig.colorbar(im, ax=ax, fraction=0.035)
+        ax = fig.add_subplot(n, 3, 3 * r + 2, projection="3d")
         _draw_frame(ax, clouds[0], None, P[frame], PARENTS, f"sensor 0: {len(clouds[0])} points + skeleton")
         ax.view_init(elev=25, azim=45)                              # roughly from sensor 0's side
-        ax = fig.add_subplot(len(actions), 3, 3 * r + 3, projection="3d")
         fused = np.concatenate(clouds)
-        _draw_frame(ax, fused, None, P[frame], PARENTS, f"4 sensors fused: {len(fused)} points")
+        _draw_frame(fig.add_subplot(n, 3, 3 * r + 3, projection="3d"), fused, None, P[frame], PARENTS,
+                    f"4 sensors fused: {len(fused)} points")
     fig.suptitle(f"ToyMVPose3D, subject {subject}: sensor 0's depth map (left), its segmented cloud\n"
                  "(alg:subject_extraction_concise_hs) with the skeleton (middle), the four sensors fused (right)",
                  fontsize=10)
