@@ -51,10 +51,12 @@ class Point2PoseConfig:
     sigma: float = 0.01                 # OT-CFM fixed noise sigma (Noise perturbation mechanism)
     cfm_sampler: str = "literal"        # "literal": eq:cfm_inference_perturb with fresh noise; "euler": ODE step
     rotation_residual: bool = False     # eq:rotation_attn's R_noisy + f; off by default, see Denoiser
-    history_residual: str = "velocity"  # X_pred = gate * anchor + denoiser output: "velocity", "last", "none"
+    history_residual: str = "none"      # not in the paper: X_pred = gate * anchor + f, anchor "velocity" or "last"
     history_noise_p: float = 0.1        # training windows whose history is replaced by N(0, I) (--init noise)
     history_jitter: float = 0.01        # max std of a per-window offset added to the training history (AR drift)
     train_i_closed: bool = False        # draw training i from all of [0, I] instead of the levels sampling visits
+    heading_frame: bool = True          # turn clouds and poses about z into the last history pose's heading
+    heading_jitter: float = 0.3         # training: std (rad) of a random turn of that frame, so the model corrects it
     # ablations of tab:ablation and tab:supp_ablation
     no_global: bool = False             # (a) w/o global feature: F_p = F_local
     no_local: bool = False              # (b) w/o local feature: F_p = Duplicate(F_global, G)
@@ -69,7 +71,7 @@ class Point2PoseConfig:
     lr: float = 5e-4                    # AdamW rate, halved after 2/3 of the epochs; the paper: 1e-4 over 20-30 epochs
     weight_decay: float = 1e-4          # AdamW weight decay
     batch_size: int = 32
-    epochs: int = 3                     # sized for a <= 15 min CPU run on the toy set; the paper uses 20-30
+    epochs: int = 6                     # sized for a <= 15 min CPU run on the toy set; the paper uses 20-30
 
     def __post_init__(self):
         self.parents = tuple(int(p) for p in self.parents)
@@ -202,6 +204,26 @@ def matrix_to_rotation_6d(R):
     return torch.cat([R[..., :, 0], R[..., :, 1]], dim=-1)
 
 
+def heading_rotation(root_6d, turn=None):
+    """R_z(-psi) (B, 3, 3), psi the heading (yaw about z) of the root's lateral axis, the first column of its
+    rotation: the pelvis' left-right axis stays nearly horizontal when the body bends. root_6d (B, 6); turn
+    (B,) radians added to psi, or None."""
+    psi = torch.atan2(root_6d[:, 1], root_6d[:, 0])
+    psi = psi if turn is None else psi + turn
+    c, s, z, o = psi.cos(), psi.sin(), torch.zeros_like(psi), torch.ones_like(psi)
+    return torch.stack([torch.stack([c, s, z], -1), torch.stack([-s, c, z], -1), torch.stack([z, z, o], -1)], 1)
+
+
+def rotate_pose(X, Rz):
+    """Turn poses X (B, ..., J, 9) by Rz (B, 3, 3): the coordinates and the root's rotation (its 6D columns)
+    turn, the other local rotations are relative to their parents and do not."""
+    Rt = Rz.transpose(1, 2).reshape(Rz.shape[0], *[1] * (X.dim() - 3), 3, 3)   # row vectors: x @ Rz^T
+    X = X.clone()
+    X[..., :3] = X[..., :3] @ Rt
+    X[..., 0, 3:] = (X[..., 0, 3:].unflatten(-1, (2, 3)) @ Rt).flatten(-2)
+    return X
+
+
 # ----------------------------------------------------------------------------------------------------
 # Building blocks
 
@@ -285,6 +307,7 @@ class PointEncoder(nn.Module):
         G, M = min(cfg.G, N), cfg.M
         flat = points.reshape(B * T, N, 3)
         patches, centres, _ = group_patches(flat, G, M)                   # (BT, G, M, 3), (BT, G, 3)
+        patches = patches / cfg.sa_radius                                 # unit scale for the MLPs
         feats = []
         if not cfg.no_local:
             h = self.local1(patches)                                      # (BT, G, M, 64)
@@ -292,7 +315,7 @@ class PointEncoder(nn.Module):
             feats.append(self.local3(maxpool(self.local2(h), 2)))             # F_local (BT, G, k1)
         if not cfg.no_global:
             ball = gather_points(flat, ball_query(centres, flat, cfg.sa_radius, cfg.sa_nsample))
-            h = torch.cat([ball - centres[:, :, None], ball], -1)         # (BT, G, nsample, 6)
+            h = torch.cat([(ball - centres[:, :, None]) / cfg.sa_radius, ball], -1)         # (BT, G, nsample, 6)
             h = torch.cat([maxpool(self.sa1(h), 2), centres], -1)             # (BT, G, 67)
             f_global = maxpool(self.sa2(h), 1)                                # F_global (BT, k2)
             feats.append(f_global[:, None].expand(-1, G, -1))             # Duplicate(F_global, G)
@@ -603,13 +626,14 @@ class Point2Pose(nn.Module):
         R_pred = f_R(R_noisy, J_pred, F_px, e_i, e_J); X_pred = [J_pred; R_pred].
         x_noisy (B, J, 9), f_px (B, J, k_px), i a number or (B,), anchor (B, J, 9) or None -> (B, J, 9).
 
-        With an anchor (from the history, see `anchor`) the denoisers predict the change from it:
-        X_pred = g * anchor + f, with a per-joint gate g (`gate_weight`). This is not in the paper. It is
-        the same kind of skip as eq:rotation_attn's residual, taken from the history instead of the noisy
-        input, and it is what lets a 15-minute CPU run use the history to the last millimetre: without it,
-        held-out MPJPE with ground-truth history was 110 mm after 400 steps and 63 mm after 1146, 5x the
-        repeat-last-frame baseline (README). The gate lets the model drop a history that disagrees with
-        the points (training replaces 10% of the histories with noise, history_noise_p)."""
+        With an anchor (history_residual "velocity" or "last"; not in the paper, off by default) the
+        denoisers predict the change from it: X_pred = g * anchor + f, with a per-joint gate g (`gate_weight`),
+        the same kind of skip as eq:rotation_attn's residual, taken from the history. Measured (README): with
+        ground-truth history it reaches 5.6 mm where the paper's model reaches ~40 mm in a CPU run, but the
+        model then learns to extrapolate the history and not to read the cloud, and under its own predictions
+        (`sample.py --history ar`) the extrapolation integrates its errors: 442 mm, 4x repeating the last
+        frame, against ~70 mm without the skip. Training on offset histories or on its own rollouts did
+        not teach it to correct from the cloud."""
         i = torch.as_tensor(i, device=x_noisy.device).expand(x_noisy.shape[0])
         e = embeddings(i, self.cfg.J)                                     # (B, J, 6)
         skip = torch.zeros_like(x_noisy) if anchor is None else self.gate_weight(f_px) * anchor  # (B, J, 9)
@@ -627,8 +651,8 @@ class Point2Pose(nn.Module):
 
     def anchor(self, history):
         """The skip of history_residual (B, J, 9), or None: "last" is the last history pose X_(T-1);
-        "velocity" (default) extrapolates it at constant velocity, 2 X_(T-1) - X_(T-2) (X_(T-1) when the
-        history has one frame). With "last" the denoiser has to learn the velocity from the ST-GCN
+        "velocity" extrapolates it at constant velocity, 2 X_(T-1) - X_(T-2) (X_(T-1) when the history
+        has one frame). With "last" the denoiser has to learn the velocity from the ST-GCN
         features, and on the toy data it stayed at ~15 mm (repeat-last 12 mm, constant velocity 3 mm)."""
         mode = self.cfg.history_residual
         if mode == "none" or self.cfg.no_pose_point:
@@ -649,6 +673,24 @@ class Point2Pose(nn.Module):
         noise = torch.randn(history.shape, generator=generator, device=dev)
         replace = torch.rand(B, 1, 1, 1, generator=generator, device=dev) < cfg.history_noise_p
         return torch.where(replace, noise, history)
+
+    def to_heading_frame(self, points, history, generator=None, train=False):
+        """heading_frame (not in the paper): turn the clouds (B, T, N, 3) and the history (B, T-1, J, 9) about z
+        by R_z(-psi), psi the heading of the last history pose's root (`heading_rotation`), so that the model
+        always sees the body facing one way; predictions are turned back. Returns points, history, R_z (or
+        None when off). Why: a subject's heading is uniform over 360 degrees in the world frame, and even a
+        plain PointNet regressing the pose from the cloud sat at the mean pose (~200 mm) for its first 600
+        steps, while in the heading frame it was at 126 mm after 250 (README). In a rollout the heading
+        comes from the model's own last prediction, so training (train=True) turns the frame by a random
+        N(0, heading_jitter^2) angle: the model learns to correct a heading that is a little off instead of
+        copying it (autoregressive MPJPE 85 mm without the turn, 70 mm with it, README)."""
+        if not self.cfg.heading_frame or self.cfg.no_pose_point:          # ablation (e) sees no history at all
+            return points, history, None
+        turn = None
+        if train:                                                         # training: the frame is off by a bit
+            turn = self.cfg.heading_jitter * torch.randn(len(points), generator=generator, device=points.device)
+        Rz = heading_rotation(history[:, -1, 0, 3:], turn)                 # (B, 3, 3)
+        return points @ Rz.transpose(1, 2)[:, None], rotate_pose(history, Rz), Rz
 
     def _groups(self):
         """The factorized perturbation treats J and R apart (subsubsec:method_noise_perturbation)."""
@@ -680,6 +722,8 @@ class Point2Pose(nn.Module):
         cfg = self.cfg
         self.check_inputs(points, history, target)
         history = self.augment_history(history, generator)
+        points, history, Rz = self.to_heading_frame(points, history, generator, train=True)
+        target = target if Rz is None else rotate_pose(target, Rz)
         f_px, anchor = self.encode(points, history), self.anchor(history)
         B = target.shape[0]
         if cfg.regression:
@@ -707,6 +751,12 @@ class Point2Pose(nn.Module):
         if not 1 <= steps <= cfg.I:
             raise ValueError(f"steps must be in [1, I={cfg.I}], got {steps}")
         self.check_inputs(points, history)
+        points, history, Rz = self.to_heading_frame(points, history)
+        x = self._sample(points, history, method, generator, steps)
+        return x if Rz is None else rotate_pose(x, Rz.transpose(1, 2))
+
+    def _sample(self, points, history, method, generator, steps):
+        cfg = self.cfg
         f_px, anchor = self.encode(points, history), self.anchor(history)
         B, dev = f_px.shape[0], f_px.device
         shape = (B, cfg.J, 9)

@@ -296,6 +296,8 @@ def test_ablation_e_ignores_the_pose_history():
     model = Point2Pose(Point2PoseConfig(no_pose_point=True, **SMALL))
     P, H, _ = batch(2, 4, 64)
     assert torch.equal(model.encode(P, H), model.encode(P, torch.randn_like(H)))
+    a, b = (model.sample(P, h, generator=torch.Generator().manual_seed(0), steps=2) for h in (H, torch.randn_like(H)))
+    assert torch.equal(a, b)                                             # nor through the heading frame
 
 
 def test_rotation_denoiser_residual_flag_adds_the_noisy_rotations():
@@ -308,7 +310,7 @@ def test_rotation_denoiser_residual_flag_adds_the_noisy_rotations():
 
 
 def test_history_residual_adds_the_gated_last_history_pose():
-    model = Point2Pose(Point2PoseConfig(**SMALL))
+    model = Point2Pose(Point2PoseConfig(history_residual="velocity", **SMALL))
     P, H, X = batch(2, 4, 64)
     assert torch.equal(model.anchor(H), 2 * H[:, -1] - H[:, -2])         # constant-velocity extrapolation
     assert torch.equal(Point2Pose(Point2PoseConfig(history_residual="last", **SMALL)).anchor(H), H[:, -1])
@@ -334,6 +336,37 @@ def test_history_augmentation_replaces_a_fraction_p_with_noise_and_offsets_the_r
     assert 0.005 < kept.std().item() < 0.02
     off = Point2Pose(Point2PoseConfig(history_noise_p=0.0, history_jitter=0.0, **SMALL))
     assert torch.equal(off.augment_history(H + 1.0), H + 1.0)
+
+
+def test_heading_frame_turns_the_root_to_heading_zero_and_back():
+    from point2pose import heading_rotation, rotate_pose
+    g = torch.Generator().manual_seed(0)
+    R = random_rotations(2 * 3 * 24, g).float().view(2, 3, 24, 3, 3)
+    X = torch.cat([torch.randn(2, 3, 24, 3, generator=g), matrix_to_rotation_6d(R)], -1)  # (B, T-1, J, 9)
+    Rz = heading_rotation(X[:, -1, 0, 3:])
+    Y = rotate_pose(X, Rz)
+    assert torch.allclose(Y[:, -1, 0, 4], torch.zeros(2), atol=1e-6) and (Y[:, -1, 0, 3] > 0).all()  # heading 0
+    assert torch.allclose(rotation_6d_to_matrix(Y[..., 0, 3:]), Rz[:, None] @ R[:, :, 0], atol=1e-5)
+    assert torch.equal(Y[..., 1:, 3:], X[..., 1:, 3:])                  # rotations relative to a parent do not turn
+    assert torch.allclose(rotate_pose(Y, Rz.transpose(1, 2)), X, atol=1e-5)
+
+
+def test_heading_frame_makes_the_prediction_turn_with_the_world():
+    """Turning the clouds and the history about z by any angle turns the sampled pose by the same angle."""
+    from point2pose import rotate_pose
+    model = Point2Pose(Point2PoseConfig(**SMALL)).eval()
+    P, H, _ = batch(3, 4, 64)
+    H[..., 3:] = matrix_to_rotation_6d(random_rotations(3 * 3 * 24, torch.Generator().manual_seed(1)).float()).view(3, 3, 24, 6)
+    a = torch.tensor([0.7, -2.0, 3.0])
+    c, s, z, o = a.cos(), a.sin(), torch.zeros(3), torch.ones(3)
+    Rz = torch.stack([torch.stack([c, -s, z], -1), torch.stack([s, c, z], -1), torch.stack([z, z, o], -1)], 1)
+    x = model.sample(P, H, generator=torch.Generator().manual_seed(0), steps=3)
+    y = model.sample(P @ Rz.transpose(1, 2)[:, None], rotate_pose(H, Rz), generator=torch.Generator().manual_seed(0), steps=3)
+    assert torch.allclose(y, rotate_pose(x, Rz), atol=1e-4)
+    off = Point2Pose(Point2PoseConfig(heading_frame=False, **SMALL)).eval()
+    x = off.sample(P, H, generator=torch.Generator().manual_seed(0), steps=3)
+    y = off.sample(P @ Rz.transpose(1, 2)[:, None], rotate_pose(H, Rz), generator=torch.Generator().manual_seed(0), steps=3)
+    assert not torch.allclose(y, rotate_pose(x, Rz), atol=1e-2)       # without it the model is not equivariant
 
 
 def test_embeddings_are_as_written():
@@ -375,11 +408,12 @@ def test_same_seed_same_samples_different_seed_different_samples():
         assert torch.equal(a, b) and not torch.allclose(a, c)
 
 
-def overfit(generative, ds, steps=300):
-    """One fixed batch of 8 windows of the tiny toy set, default model without the history augmentation (a
-    regulariser whose noise histories would set the loss floor), AdamW at 1e-3 (the run is short)."""
+def overfit(generative, ds, steps=600):
+    """One fixed batch of 8 windows of the tiny toy set, default model without the augmentations of the history
+    and of its heading frame (regularisers that would set the loss floor), AdamW at 1e-3 (the run is short)."""
     torch.manual_seed(0)
-    model = Point2Pose(Point2PoseConfig(generative=generative, history_noise_p=0.0, history_jitter=0.0))
+    model = Point2Pose(Point2PoseConfig(generative=generative, history_noise_p=0.0, history_jitter=0.0,
+                                        heading_jitter=0.0))
     items = [ds[int(k)] for k in np.linspace(0, len(ds) - 1, 8).round()]
     P, H, X = (torch.stack([it[key] for it in items]) for key in ("points", "history", "target"))
     g = torch.Generator().manual_seed(3)
