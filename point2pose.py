@@ -315,7 +315,7 @@ class PointEncoder(nn.Module):
             feats.append(self.local3(maxpool(self.local2(h), 2)))             # F_local (BT, G, k1)
         if not cfg.no_global:
             ball = gather_points(flat, ball_query(centres, flat, cfg.sa_radius, cfg.sa_nsample))
-            h = torch.cat([(ball - centres[:, :, None]) / cfg.sa_radius, ball], -1)         # (BT, G, nsample, 6)
+            h = torch.cat([(ball - centres[:, :, None]) / cfg.sa_radius, ball], -1)   # (BT, G, nsample, 6)
             h = torch.cat([maxpool(self.sa1(h), 2), centres], -1)             # (BT, G, 67)
             f_global = maxpool(self.sa2(h), 1)                                # F_global (BT, k2)
             feats.append(f_global[:, None].expand(-1, G, -1))             # Duplicate(F_global, G)
@@ -585,8 +585,9 @@ class Point2Pose(nn.Module):
         else:
             self.denoiser_J = Denoiser(cfg, 3, k_px, residual=False)      # eq:coordinate_attn
             self.denoiser_R = Denoiser(cfg, 6, 3 + k_px, residual=cfg.rotation_residual)  # eq:rotation_attn
-        self.gate = nn.Linear(k_px, 1)                                    # history_residual's gate logit / 5
-        nn.init.constant_(self.gate.bias, 1.2)                            # starts open: sigmoid(6) = 0.9975
+        if cfg.history_residual != "none" and not cfg.no_pose_point:      # only where `anchor` gives a skip
+            self.gate = nn.Linear(k_px, 1)                                # history_residual's gate logit / 5
+            nn.init.constant_(self.gate.bias, 1.2)                        # starts open: sigmoid(6) = 0.9975
         self.register_buffer("abar", ddpm_schedule(cfg.I, cfg.schedule).float())
 
     def check_inputs(self, points, history, target=None):
@@ -809,7 +810,7 @@ if __name__ == "__main__":
     model = Point2Pose(cfg)
     P, H, X = torch.randn(32, 4, 256, 3, generator=g) * 0.3, torch.randn(32, 3, 24, 9, generator=g) * 0.2, torch.randn(32, 24, 9, generator=g) * 0.2
     with torch.inference_mode():
-        f1, a1, x1 = model.encode(P[:1], H[:1]), H[:1, -1], X[:1]
+        f1, a1, x1 = model.encode(P[:1], H[:1]), model.anchor(H[:1]), X[:1]   # the configured skip, if any
         timeit("one denoiser call (J and R), B = 1", "m.denoise(x, f, 5, a)", m=model, x=x1, f=f1, a=a1)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr)
 
