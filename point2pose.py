@@ -54,6 +54,7 @@ class Point2PoseConfig:
     history_residual: str = "none"      # not in the paper: X_pred = gate * anchor + f, anchor "velocity" or "last"
     history_noise_p: float = 0.1        # training windows whose history is replaced by N(0, I) (--init noise)
     history_jitter: float = 0.01        # max std of a per-window offset added to the training history (AR drift)
+    history_turn_p: float = 0.2         # training windows whose history (not cloud or target) turns about z at random
     train_i_closed: bool = False        # draw training i from all of [0, I] instead of the levels sampling visits
     heading_frame: bool = True          # turn clouds and poses about z into the last history pose's heading
     heading_jitter: float = 0.3         # training: std (rad) of a random turn of that frame, so the model corrects it
@@ -65,13 +66,12 @@ class Point2PoseConfig:
     no_pose_point: bool = False         # (e) w/o pose-point feature encoder: F_px = Duplicate(F_p^st, J)
     joint_denoiser: bool = False        # (f) one denoiser for [J; R] instead of the factorized pair
     pc_last_frame_only: bool = False    # tab:supp_ablation: the point cloud encoder sees only the last frame
-    joint_point_attn: bool = False      # not in the paper: F_p per joint by attention into the point tokens
     regression: bool = False            # non-generative baseline: same encoders, X regressed in one pass
     # optimisation (subsec:exp_imple, sec:supp_exp_detail)
     lr: float = 5e-4                    # AdamW rate, halved after 2/3 of the epochs; the paper: 1e-4 over 20-30 epochs
     weight_decay: float = 1e-4          # AdamW weight decay
     batch_size: int = 32
-    epochs: int = 6                     # sized for a <= 15 min CPU run on the toy set; the paper uses 20-30
+    epochs: int = 9                     # sized for a <= 15 min CPU run on the toy set; the paper uses 20-30
 
     def __post_init__(self):
         self.parents = tuple(int(p) for p in self.parents)
@@ -204,14 +204,18 @@ def matrix_to_rotation_6d(R):
     return torch.cat([R[..., :, 0], R[..., :, 1]], dim=-1)
 
 
+def rot_z(a):
+    """R_z(a) (B, 3, 3), a turn by a (B,) radians about the vertical axis."""
+    c, s, z, o = a.cos(), a.sin(), torch.zeros_like(a), torch.ones_like(a)
+    return torch.stack([torch.stack([c, -s, z], -1), torch.stack([s, c, z], -1), torch.stack([z, z, o], -1)], 1)
+
+
 def heading_rotation(root_6d, turn=None):
     """R_z(-psi) (B, 3, 3), psi the heading (yaw about z) of the root's lateral axis, the first column of its
     rotation: the pelvis' left-right axis stays nearly horizontal when the body bends. root_6d (B, 6); turn
     (B,) radians added to psi, or None."""
     psi = torch.atan2(root_6d[:, 1], root_6d[:, 0])
-    psi = psi if turn is None else psi + turn
-    c, s, z, o = psi.cos(), psi.sin(), torch.zeros_like(psi), torch.ones_like(psi)
-    return torch.stack([torch.stack([c, s, z], -1), torch.stack([-s, c, z], -1), torch.stack([z, z, o], -1)], 1)
+    return rot_z(-(psi if turn is None else psi + turn))
 
 
 def rotate_pose(X, Rz):
@@ -301,7 +305,7 @@ class PointEncoder(nn.Module):
         self.head = nn.Sequential(nn.LayerNorm(cfg.d_model), nn.Linear(cfg.d_model, cfg.k_p))
 
     def forward(self, points):
-        """-> F_p^st (B, k_p) and the attended tokens (B, T' G', d) (for joint_point_attn)."""
+        """-> F_p^st (B, k_p)."""
         cfg = self.cfg
         B, T, N, _ = points.shape
         G, M = min(cfg.G, N), cfg.M
@@ -331,8 +335,7 @@ class PointEncoder(nn.Module):
             x = x.mean(2, keepdim=True)
         else:
             x = self.spatial(x.reshape(B * T_, G, -1)).view(B, T_, G, -1)  # attention over G, per frame
-        tokens = x.flatten(1, 2)                                          # (B, T*G, d)
-        return self.head(maxpool(tokens, 1)), tokens                      # F_p^st (B, k_p), tokens
+        return self.head(maxpool(x.flatten(1, 2), 1))                     # F_p^st (B, k_p)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -575,11 +578,6 @@ class Point2Pose(nn.Module):
         self.point_encoder = PointEncoder(cfg)
         self.history_encoder = None if cfg.no_pose_point else PoseHistoryEncoder(cfg)
         k_px = cfg.k_p + (0 if cfg.no_pose_point else cfg.k_x)
-        if cfg.joint_point_attn:                                          # queries: joint j's F_x and a joint vector
-            self.joint_query = nn.Linear(cfg.k_x if not cfg.no_pose_point else cfg.k_p, cfg.d_model)
-            self.joint_pos = nn.Parameter(torch.randn(cfg.J, cfg.d_model) * 0.02)
-            self.joint_point = AttnBlock(cfg.d_model, cfg.n_head)
-            self.joint_point_out = nn.Linear(cfg.d_model, cfg.k_p)
         if cfg.joint_denoiser:                                            # ablation (f)
             self.denoiser_X = Denoiser(cfg, 9, k_px, residual=False)
         else:
@@ -614,12 +612,9 @@ class Point2Pose(nn.Module):
         Ablation (e) drops F_x: F_px = Duplicate(F_p^st, J)."""
         if self.cfg.pc_last_frame_only:                                   # tab:supp_ablation
             points = points[:, -1:]
-        f_p_st, tokens = self.point_encoder(points)
+        f_p_st = self.point_encoder(points)
         f_p = f_p_st[:, None].expand(-1, self.cfg.J, -1)                   # Duplicate(F_p^st, J): (B, J, k_p)
         f_x = None if self.history_encoder is None else self.history_encoder(history)   # (B, J, k_x)
-        if self.cfg.joint_point_attn:                                     # each joint reads the point tokens
-            q = self.joint_query(f_p if f_x is None else f_x) + self.joint_pos
-            f_p = f_p + self.joint_point_out(self.joint_point(q, tokens))
         return f_p if f_x is None else torch.cat([f_x, f_p], -1)
 
     def denoise(self, x_noisy, f_px, i, anchor=None):
@@ -663,11 +658,21 @@ class Point2Pose(nn.Module):
         return 2 * history[:, -1] - history[:, -2]
 
     def augment_history(self, history, generator=None):
-        """Training-time history corruption (not in the paper): each window's history gets a constant offset
-        of std u * history_jitter (u ~ U(0, 1)), the drift of an autoregressive run, and with probability
-        history_noise_p it is replaced by N(0, I), as `sample.py --init noise` starts (tab:cmp_lack_prior)."""
+        """Training-time history corruption (not in the paper), the errors of an autoregressive run:
+        - with probability history_turn_p the whole history turns about z by an angle ~ U(-pi, pi), while the
+          clouds and the target do not: a rollout whose heading went wrong, which the model must read back
+          from the cloud. Without it, `--init noise` rollouts often locked onto the body seen from behind
+          (heading off by 110-177 degrees to the end: 11 of 36 sequences at 3 epochs, 1 of 36 with p = 0.2,
+          README "What was tried");
+        - a constant offset of std u * history_jitter (u ~ U(0, 1));
+        - with probability history_noise_p, N(0, I) instead, as `sample.py --init noise` starts
+          (tab:cmp_lack_prior)."""
         cfg = self.cfg
         B, dev = history.shape[0], history.device
+        if cfg.history_turn_p > 0:
+            turn = (2 * torch.rand(B, generator=generator, device=dev) - 1) * math.pi
+            turn = turn * (torch.rand(B, generator=generator, device=dev) < cfg.history_turn_p)
+            history = rotate_pose(history, rot_z(turn))
         u = torch.rand(B, 1, 1, 1, generator=generator, device=dev)
         offset = torch.randn(B, 1, *history.shape[2:], generator=generator, device=dev)
         history = history + cfg.history_jitter * u * offset
@@ -683,8 +688,9 @@ class Point2Pose(nn.Module):
         plain PointNet regressing the pose from the cloud sat at the mean pose (~200 mm) for its first 600
         steps, while in the heading frame it was at 126 mm after 250 (README). In a rollout the heading
         comes from the model's own last prediction, so training (train=True) turns the frame by a random
-        N(0, heading_jitter^2) angle: the model learns to correct a heading that is a little off instead of
-        copying it (autoregressive MPJPE 85 mm without the turn, 70 mm with it, README)."""
+        N(0, heading_jitter^2) angle, clouds and poses together: an augmentation of the frame (autoregressive
+        MPJPE 85 mm without the turn, 70 mm with it, README). A history whose heading disagrees with the
+        cloud is `augment_history`'s history_turn_p."""
         if not self.cfg.heading_frame or self.cfg.no_pose_point:          # ablation (e) sees no history at all
             return points, history, None
         turn = None

@@ -274,7 +274,7 @@ def test_shapes_through_encode_denoise_loss_sample(T, N):
 
 
 ABLATIONS = ["no_global", "no_local", "no_temporal_attn", "no_spatial_attn", "no_pose_point",
-             "joint_denoiser", "pc_last_frame_only", "regression", "joint_point_attn"]
+             "joint_denoiser", "pc_last_frame_only", "regression"]
 
 
 @pytest.mark.parametrize("flag", ABLATIONS)
@@ -334,8 +334,37 @@ def test_history_augmentation_replaces_a_fraction_p_with_noise_and_offsets_the_r
     kept = out[~replaced]
     assert torch.allclose(kept[:, 0], kept[:, 2])               # one offset per window: velocity unchanged
     assert 0.005 < kept.std().item() < 0.02
-    off = Point2Pose(Point2PoseConfig(history_noise_p=0.0, history_jitter=0.0, **SMALL))
+    off = Point2Pose(Point2PoseConfig(history_noise_p=0.0, history_jitter=0.0, history_turn_p=0.0, **SMALL))
     assert torch.equal(off.augment_history(H + 1.0), H + 1.0)
+
+
+def test_rot_z_turns_x_towards_y_and_inverts_with_the_opposite_angle():
+    from point2pose import rot_z
+    a = torch.tensor([math.pi / 2, 0.3, -2.5])
+    assert torch.allclose(rot_z(a[:1])[0] @ torch.tensor([1.0, 0, 0]), torch.tensor([0.0, 1, 0]), atol=1e-6)
+    assert torch.allclose(rot_z(a) @ rot_z(-a), torch.eye(3).expand(3, 3, 3), atol=1e-6)
+    assert torch.allclose(torch.linalg.det(rot_z(a)), torch.ones(3))
+
+
+def test_history_turn_turns_a_fraction_p_of_histories_about_z_as_a_whole():
+    """history_turn_p: the history of a window turns about z by one uniform angle (all its frames, the
+    coordinates and the root's rotation), as a rollout that lost its heading; the rest stays as it was."""
+    from point2pose import rotate_pose
+    model = Point2Pose(Point2PoseConfig(history_noise_p=0.0, history_jitter=0.0, history_turn_p=0.5, **SMALL))
+    g = torch.Generator().manual_seed(0)
+    R = random_rotations(2000 * 3 * 24, g).float().view(2000, 3, 24, 3, 3)
+    H = torch.cat([torch.randn(2000, 3, 24, 3, generator=g), matrix_to_rotation_6d(R)], -1)
+    out = model.augment_history(H, torch.Generator().manual_seed(1))
+    psi = lambda X: torch.atan2(X[:, :, 0, 4], X[:, :, 0, 3])         # (B, T-1) root headings
+    turn = (psi(out) - psi(H) + math.pi) % (2 * math.pi) - math.pi     # (B, T-1)
+    assert torch.allclose(turn, turn[:, :1].expand_as(turn), atol=1e-4)  # one angle per window
+    turned = turn[:, 0].abs() > 1e-4
+    assert abs(turned.float().mean().item() - 0.5) < 0.05
+    assert abs(turn[turned, 0].abs().mean().item() - math.pi / 2) < 0.15   # |U(-pi, pi)| has mean pi/2
+    c, s = turn[:, 0].cos(), turn[:, 0].sin()
+    Rz = torch.stack([torch.stack([c, -s, 0 * c], -1), torch.stack([s, c, 0 * c], -1),
+                      torch.stack([0 * c, 0 * c, 1 + 0 * c], -1)], 1)
+    assert torch.allclose(out, rotate_pose(H, Rz), atol=1e-4)        # the whole pose turns, joints included
 
 
 def test_heading_frame_turns_the_root_to_heading_zero_and_back():
@@ -413,7 +442,7 @@ def overfit(generative, ds, steps=600):
     and of its heading frame (regularisers that would set the loss floor), AdamW at 1e-3 (the run is short)."""
     torch.manual_seed(0)
     model = Point2Pose(Point2PoseConfig(generative=generative, history_noise_p=0.0, history_jitter=0.0,
-                                        heading_jitter=0.0))
+                                        history_turn_p=0.0, heading_jitter=0.0))
     items = [ds[int(k)] for k in np.linspace(0, len(ds) - 1, 8).round()]
     P, H, X = (torch.stack([it[key] for it in items]) for key in ("points", "history", "target"))
     g = torch.Generator().manual_seed(3)
