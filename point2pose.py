@@ -57,7 +57,7 @@ class Point2PoseConfig:
     history_turn_p: float = 0.2         # training windows whose history (not cloud or target) turns about z at random
     train_i_closed: bool = False        # draw training i from all of [0, I] instead of the levels sampling visits
     heading_frame: bool = True          # turn clouds and poses about z into the last history pose's heading
-    heading_jitter: float = 0.3         # training: std (rad) of a random turn of that frame, so the model corrects it
+    heading_jitter: float = 0.3         # training: std (rad) of a random turn of that frame (cloud and poses together)
     # ablations of tab:ablation and tab:supp_ablation
     no_global: bool = False             # (a) w/o global feature: F_p = F_local
     no_local: bool = False              # (b) w/o local feature: F_p = Duplicate(F_global, G)
@@ -662,7 +662,7 @@ class Point2Pose(nn.Module):
         - with probability history_turn_p the whole history turns about z by an angle ~ U(-pi, pi), while the
           clouds and the target do not: a rollout whose heading went wrong, which the model must read back
           from the cloud. Without it, `--init noise` rollouts often locked onto the body seen from behind
-          (heading off by 110-177 degrees to the end: 11 of 36 sequences at 3 epochs, 1 of 36 with p = 0.2,
+          (heading off by 94-177 degrees to the end: 11 of 36 sequences at 3 epochs, 1 of 36 with p = 0.2,
           README "What was tried");
         - a constant offset of std u * history_jitter (u ~ U(0, 1));
         - with probability history_noise_p, N(0, I) instead, as `sample.py --init noise` starts

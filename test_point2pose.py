@@ -349,7 +349,7 @@ def test_rot_z_turns_x_towards_y_and_inverts_with_the_opposite_angle():
 def test_history_turn_turns_a_fraction_p_of_histories_about_z_as_a_whole():
     """history_turn_p: the history of a window turns about z by one uniform angle (all its frames, the
     coordinates and the root's rotation), as a rollout that lost its heading; the rest stays as it was."""
-    from point2pose import rotate_pose
+    from point2pose import rot_z, rotate_pose
     model = Point2Pose(Point2PoseConfig(history_noise_p=0.0, history_jitter=0.0, history_turn_p=0.5, **SMALL))
     g = torch.Generator().manual_seed(0)
     R = random_rotations(2000 * 3 * 24, g).float().view(2000, 3, 24, 3, 3)
@@ -361,10 +361,7 @@ def test_history_turn_turns_a_fraction_p_of_histories_about_z_as_a_whole():
     turned = turn[:, 0].abs() > 1e-4
     assert abs(turned.float().mean().item() - 0.5) < 0.05
     assert abs(turn[turned, 0].abs().mean().item() - math.pi / 2) < 0.15   # |U(-pi, pi)| has mean pi/2
-    c, s = turn[:, 0].cos(), turn[:, 0].sin()
-    Rz = torch.stack([torch.stack([c, -s, 0 * c], -1), torch.stack([s, c, 0 * c], -1),
-                      torch.stack([0 * c, 0 * c, 1 + 0 * c], -1)], 1)
-    assert torch.allclose(out, rotate_pose(H, Rz), atol=1e-4)        # the whole pose turns, joints included
+    assert torch.allclose(out, rotate_pose(H, rot_z(turn[:, 0])), atol=1e-4)        # the whole pose turns, joints included
 
 
 def test_heading_frame_turns_the_root_to_heading_zero_and_back():
@@ -382,13 +379,11 @@ def test_heading_frame_turns_the_root_to_heading_zero_and_back():
 
 def test_heading_frame_makes_the_prediction_turn_with_the_world():
     """Turning the clouds and the history about z by any angle turns the sampled pose by the same angle."""
-    from point2pose import rotate_pose
+    from point2pose import rot_z, rotate_pose
     model = Point2Pose(Point2PoseConfig(**SMALL)).eval()
     P, H, _ = batch(3, 4, 64)
     H[..., 3:] = matrix_to_rotation_6d(random_rotations(3 * 3 * 24, torch.Generator().manual_seed(1)).float()).view(3, 3, 24, 6)
-    a = torch.tensor([0.7, -2.0, 3.0])
-    c, s, z, o = a.cos(), a.sin(), torch.zeros(3), torch.ones(3)
-    Rz = torch.stack([torch.stack([c, -s, z], -1), torch.stack([s, c, z], -1), torch.stack([z, z, o], -1)], 1)
+    Rz = rot_z(torch.tensor([0.7, -2.0, 3.0]))
     x = model.sample(P, H, generator=torch.Generator().manual_seed(0), steps=3)
     y = model.sample(P @ Rz.transpose(1, 2)[:, None], rotate_pose(H, Rz), generator=torch.Generator().manual_seed(0), steps=3)
     assert torch.allclose(y, rotate_pose(x, Rz), atol=1e-4)
