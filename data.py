@@ -607,12 +607,13 @@ def build(size="default", seed=0, views=(0,), path=None, workers=2):
     sid, act, rep, local_R, P, clouds = zip(*seqs)
     clouds = [c for seq in clouds for frame in seq for c in frame]  # (frame, view) order
     sizes = np.array([len(c) for c in clouds], np.int64).reshape(-1, len(views))  # (frames, views)
-    np.savez(path + ".tmp.npz", points=np.round(np.concatenate(clouds) * 1000).astype(np.int16),  # (P, 3) mm
+    tmp = f"{path}.{os.getpid()}.tmp.npz"                          # two runs building at once do not collide
+    np.savez(tmp, points=np.round(np.concatenate(clouds) * 1000).astype(np.int16),  # (P, 3) mm
              cloud_sizes=sizes, views=np.array(views), joints=np.concatenate(P).astype(np.float32),
              pose=np.concatenate([pose_vector(p, R) for p, R in zip(P, local_R)]),
              seq_lengths=np.array([len(p) for p in P]), seq_subject=np.array(sid), seq_action=np.array(act),
              seq_rep=np.array(rep), build_seconds=np.array(time.time() - t0))
-    os.replace(path + ".tmp.npz", path)
+    os.replace(tmp, path)
     print(f"built {len(seqs)} sequences, {len(sizes)} frames, {sizes.mean():.0f} points per frame and view "
           f"in {time.time() - t0:.0f} s -> {path}", file=sys.stderr)
     return path
@@ -666,8 +667,9 @@ class WindowDataset(torch.utils.data.Dataset):
         else:
             pts, self.n_padded = _subsample(clouds, N, seed)
             if fps_cache:
-                np.savez(fps_cache + ".tmp.npz", points=pts, n_padded=self.n_padded)
-                os.replace(fps_cache + ".tmp.npz", fps_cache)
+                tmp = f"{fps_cache}.{os.getpid()}.tmp.npz"
+                np.savez(tmp, points=pts, n_padded=self.n_padded)
+                os.replace(tmp, fps_cache)
         center = pts.mean(1)                                        # (F, 3)
         self._points = torch.from_numpy(pts - center[:, None])      # (F, N, 3)
         self._center = torch.from_numpy(center)

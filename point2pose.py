@@ -315,8 +315,11 @@ class PointEncoder(nn.Module):
         feats = []
         if not cfg.no_local:
             h = self.local1(patches)                                      # (BT, G, M, 64)
-            h = torch.cat([h, maxpool(h, 2)[:, :, None].expand_as(h)], -1)  # (BT, G, M, 128)
-            feats.append(self.local3(maxpool(self.local2(h), 2)))             # F_local (BT, G, k1)
+            # local2 of [h; max_M h], its weight split so that the (BT, G, M, 128) concatenation is never
+            # built: the same numbers in less time
+            W, c = self.local2[0].weight, h.shape[-1]
+            h = F.linear(h, W[:, :c]) + F.linear(maxpool(h, 2), W[:, c:], self.local2[0].bias)[:, :, None]
+            feats.append(self.local3(maxpool(F.relu(h), 2)))              # F_local (BT, G, k1)
         if not cfg.no_global:
             ball = gather_points(flat, ball_query(centres, flat, cfg.sa_radius, cfg.sa_nsample))
             h = torch.cat([(ball - centres[:, :, None]) / cfg.sa_radius, ball], -1)   # (BT, G, nsample, 6)

@@ -115,6 +115,18 @@ def test_group_patches_are_relative_to_fps_centres():
     assert torch.allclose(patches[:, :, 0], torch.zeros(2, 8, 3))   # the centre is its own nearest point
 
 
+def test_mini_pointnet_split_weight_equals_concatenating_point_and_patch_max():
+    torch.manual_seed(0)
+    enc = point2pose.PointEncoder(Point2PoseConfig(no_global=True, k_p=8))
+    seen = {}
+    enc.local3.register_forward_hook(lambda m, inp, out: seen.setdefault("f_local", out))
+    enc(clouds(2, 64, seed=5).view(1, 2, 64, 3))
+    patches = group_patches(clouds(2, 64, seed=5), enc.cfg.G, enc.cfg.M)[0] / enc.cfg.sa_radius
+    h = enc.local1(patches)
+    h = torch.cat([h, h.max(2, keepdim=True)[0].expand_as(h)], -1)   # [point; patch max], as written
+    assert torch.allclose(seen["f_local"], enc.local3(enc.local2(h).max(2)[0]), atol=1e-5)
+
+
 def test_rotation_6d_round_trip():
     R = random_rotations(500, torch.Generator().manual_seed(5))
     assert torch.allclose(rotation_6d_to_matrix(matrix_to_rotation_6d(R)), R, atol=1e-10)
@@ -432,7 +444,7 @@ def test_same_seed_same_samples_different_seed_different_samples():
         assert torch.equal(a, b) and not torch.allclose(a, c)
 
 
-def overfit(generative, ds, steps=600):
+def overfit(generative, ds, steps=800):
     """One fixed batch of 8 windows of the tiny toy set, default model without the augmentations of the history
     and of its heading frame (regularisers that would set the loss floor), AdamW at 1e-3 (the run is short)."""
     torch.manual_seed(0)

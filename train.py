@@ -350,7 +350,8 @@ def main(argv=None):
 
     # data: training windows of subjects 1-10, a fixed set of held-out windows (subjects 11-12) for validation
     t0 = time.time()
-    kw = dict(size=run["data_size"], views=run["views"], seed=run["seed"], root=args.data_root)
+    # the toy world is the same for every --seed (sample.py evaluates on the seed-0 test subjects)
+    kw = dict(size=run["data_size"], views=run["views"], root=args.data_root)
     train_ds = make_dataset(run["dataset"], "train", cfg.T, cfg.N, **kw)
     val_ds = make_dataset(run["dataset"], "test", cfg.T, cfg.N, **kw)
     n_val = min(args.val_windows, len(val_ds))
