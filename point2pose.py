@@ -68,7 +68,7 @@ class Point2PoseConfig:
     pc_last_frame_only: bool = False    # tab:supp_ablation: the point cloud encoder sees only the last frame
     regression: bool = False            # non-generative baseline: same encoders, X regressed in one pass
     # optimisation (subsec:exp_imple, sec:supp_exp_detail)
-    lr: float = 5e-4                    # AdamW rate, halved after 2/3 of the epochs; the paper: 1e-4 over 20-30 epochs
+    lr: float = 3e-4                    # AdamW rate, halved after 2/3 of the epochs; the paper: 1e-4 over 20-30 epochs
     weight_decay: float = 1e-4          # AdamW weight decay
     batch_size: int = 32
     epochs: int = 9                     # sized for a <= 15 min CPU run on the toy set; the paper uses 20-30

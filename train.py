@@ -10,7 +10,8 @@ Train Point2Pose (WACV 2026) on the toy MVPose3D data, or on real data converted
 The optimisation is the paper's (subsec:exp_imple, sec:supp_exp_detail): AdamW, weight decay 1e-4,
 batch 32, T = 4, N = 256, I = 20, and "30 epochs, halving the learning rate after 20 epochs", i.e.
 the rate is halved after two thirds of the steps. The paper's rate is 1e-4 over 20-30 GPU epochs;
-the CPU default (about 14 minutes on 2 cores) is 9 epochs at 5e-4.
+the CPU default (about 14 minutes on 2 cores) is 9 epochs at 3e-4: 5e-4 and 1e-3 learn faster with
+ground-truth history and drift more when the model runs on its own predictions (README).
 Every field of Point2PoseConfig is a flag; the resolved config is printed at start and stored in
 the checkpoint, which is a plain dict read back with torch.load(..., weights_only=True).
 """
