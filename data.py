@@ -588,6 +588,14 @@ def _build_job(args):
     return sid, a, rep, local_R, P, clouds
 
 
+def savez_atomic(path, **arrays):
+    """np.savez to a temporary file named for this process, then os.replace: a crash leaves no torn cache,
+    and two runs building the same cache at once do not write into one temporary file."""
+    tmp = f"{path}.{os.getpid()}.tmp.npz"
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
 def build(size="default", seed=0, views=(0,), path=None, workers=2):
     """Build the set of `size` as seen by sensors `views` and save it as one .npz (points as int16 mm)."""
     cfg = SIZES[size]
@@ -607,13 +615,11 @@ def build(size="default", seed=0, views=(0,), path=None, workers=2):
     sid, act, rep, local_R, P, clouds = zip(*seqs)
     clouds = [c for seq in clouds for frame in seq for c in frame]  # (frame, view) order
     sizes = np.array([len(c) for c in clouds], np.int64).reshape(-1, len(views))  # (frames, views)
-    tmp = f"{path}.{os.getpid()}.tmp.npz"                          # two runs building at once do not collide
-    np.savez(tmp, points=np.round(np.concatenate(clouds) * 1000).astype(np.int16),  # (P, 3) mm
+    savez_atomic(path, points=np.round(np.concatenate(clouds) * 1000).astype(np.int16),  # (P, 3) mm
              cloud_sizes=sizes, views=np.array(views), joints=np.concatenate(P).astype(np.float32),
              pose=np.concatenate([pose_vector(p, R) for p, R in zip(P, local_R)]),
              seq_lengths=np.array([len(p) for p in P]), seq_subject=np.array(sid), seq_action=np.array(act),
              seq_rep=np.array(rep), build_seconds=np.array(time.time() - t0))
-    os.replace(tmp, path)
     print(f"built {len(seqs)} sequences, {len(sizes)} frames, {sizes.mean():.0f} points per frame and view "
           f"in {time.time() - t0:.0f} s -> {path}", file=sys.stderr)
     return path
@@ -667,9 +673,7 @@ class WindowDataset(torch.utils.data.Dataset):
         else:
             pts, self.n_padded = _subsample(clouds, N, seed)
             if fps_cache:
-                tmp = f"{fps_cache}.{os.getpid()}.tmp.npz"
-                np.savez(tmp, points=pts, n_padded=self.n_padded)
-                os.replace(tmp, fps_cache)
+                savez_atomic(fps_cache, points=pts, n_padded=self.n_padded)
         center = pts.mean(1)                                        # (F, 3)
         self._points = torch.from_numpy(pts - center[:, None])      # (F, N, 3)
         self._center = torch.from_numpy(center)

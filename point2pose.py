@@ -292,7 +292,7 @@ class PointEncoder(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.local1 = mlp(3, 32, 64, last_act=True)                       # mini-PointNet, per point
-        self.local2 = mlp(128, 64, last_act=True)                         # [point; patch max], per point
+        self.local2 = mlp(128, 64, last_act=True)                         # [point; patch max]; forward splits its weight
         self.local3 = nn.Linear(64, cfg.k1)                               # after the max: per patch
         self.sa1 = mlp(6, 32, 64, last_act=True)                          # PointNet++ SA: [xyz - centre; xyz]
         self.sa2 = mlp(64 + 3, 128, cfg.k2)                               # global SA over the SA1 centres
