@@ -685,6 +685,15 @@ def _pixel_components(mask):
     return idx, connected_components(len(idx), np.concatenate(I), np.concatenate(Jn))
 
 
+def back_project(D, idx, K, T_ext):
+    """The world points (M, 3) of the flat pixel indices idx (M,) of depth map D (H, W): the intrinsics K (depth
+    along the optical axis), then the extrinsics T_ext (x, y, z, 1)^T."""
+    v, u = np.divmod(idx, D.shape[1])
+    z = D.flat[idx]
+    P = np.stack([(u + 0.5 - K[0, 2]) / K[0, 0] * z, (v + 0.5 - K[1, 2]) / K[1, 1] * z, z], -1)
+    return P @ T_ext[:3, :3].T + T_ext[:3, 3]
+
+
 def segment_human(depth, ref_depth, K, T_ext, tau=0.05, eps=0.1, min_samples=5, join=0.2, sor_k=12, sor_std=3.0,
                   return_pixels=False):
     """alg:subject_extraction_concise_hs: depth map D (H, W) -> the human's world-frame points (M, 3).
@@ -701,10 +710,7 @@ def segment_human(depth, ref_depth, K, T_ext, tau=0.05, eps=0.1, min_samples=5, 
     if len(idx) == 0:
         return (np.zeros((0, 3)), idx) if return_pixels else np.zeros((0, 3))
     idx = idx[lab == np.bincount(lab).argmax()]
-    v, u = np.divmod(idx, D.shape[1])
-    z = D.flat[idx]
-    P = np.stack([(u + 0.5 - K[0, 2]) / K[0, 0] * z, (v + 0.5 - K[1, 2]) / K[1, 1] * z, z], -1)
-    P = P @ T_ext[:3, :3].T + T_ext[:3, 3]                         # T_ext (x, y, z, 1)^T
+    P = back_project(D, idx, K, T_ext)
     dist = torch.cdist(*[torch.as_tensor(P, dtype=torch.float32)] * 2).numpy()  # float32: faster, exact enough
     lab = dbscan(P, eps, min_samples, dist)
     if (lab >= 0).any():                                            # the largest cluster and those within `join`
@@ -736,25 +742,80 @@ def gpc(points, radius=0.1, lam=3.0, n_c=10, k=8, margin=0.1):
     N = len(points)
     if N == 0:
         return np.zeros(0, bool)
-    i, j = np.divmod(np.flatnonzero(pairwise_distances(np.c_[points[:, :2], np.zeros(N)]) <= radius), N)
-    lab = connected_components(N, i, j)                             # the xy clusters C_i
+    xy = torch.as_tensor(points[:, :2], dtype=torch.float32)
+    i, j = np.divmod(np.flatnonzero((torch.cdist(xy, xy) <= radius).numpy()), N)
+    lab = connected_components(N, i, j)                             # the xy clusters C_i, (N,)
     z = points[:, 2]
-    alive = np.zeros(N, bool)                                       # points of the depth-filtered clusters
-    for c in np.unique(lab):
-        m = lab == c
-        mu, sd = z[m].mean(), z[m].std()
-        m = m & (np.abs(z - mu) < lam * sd) if sd > 0 else m
-        if m.sum() >= n_c:
-            alive |= m
+    size = np.bincount(lab, minlength=N)
+    mu = np.bincount(lab, z, N)[lab] / size[lab]                    # mu(C_i) and sigma(C_i) per point
+    sd = np.sqrt(np.bincount(lab, (z - mu) ** 2, N)[lab] / size[lab])
+    m = (np.abs(z - mu) < lam * sd) | (sd == 0)
+    alive = m & (np.bincount(lab[m], minlength=N)[lab] >= n_c)      # the depth-filtered clusters, n_c or more
     if not alive.any():
         return alive
     star = alive & (lab == np.bincount(lab[alive], minlength=N).argmax())   # C_i*
     M1, M2 = np.abs(z[star]).min() - margin, np.abs(z[star]).max() + margin
     ai = np.flatnonzero(alive)
-    d = pairwise_distances(points[ai])[star[ai]]                    # (|C_i*|, |alive|)
-    nn = ai[np.argpartition(d, min(k, len(ai) - 1), axis=1)[:, :k + 1]].reshape(-1)  # kNN, itself included
+    p = torch.as_tensor(points, dtype=torch.float32)
+    d = torch.cdist(p[star], p[ai])                                 # (|C_i*|, |alive|)
+    nn = ai[d.topk(min(k + 1, len(ai)), 1, largest=False).indices.numpy().reshape(-1)]  # kNN, itself included
     nn = nn[(np.abs(z[nn]) > M1) & (np.abs(z[nn]) < M2)]
     return alive & np.isin(lab, np.unique(lab[nn]))
+
+
+def gpc_masks(clouds):
+    """gpc on every cloud of a list (train.py / sample.py --gpc) -> one keep mask (sum of sizes,) bool. A cloud
+    that GPC would empty keeps all its points, and their number is reported."""
+    keep, emptied, t0 = [], 0, time.time()
+    for f, c in enumerate(clouds):
+        k = gpc(c)
+        emptied += not k.any()
+        keep.append(k if k.any() else np.ones(len(c), bool))
+        if len(clouds) > 1000 and (f + 1) % 500 == 0:
+            rate = (f + 1) / (time.time() - t0)
+            print(f"\rGPC: {f + 1}/{len(clouds)} clouds, {rate:.0f}/s, ETA {(len(clouds) - f - 1) / rate:.0f} s   ",
+                  end="", file=sys.stderr, flush=True)
+    keep = np.concatenate(keep) if keep else np.zeros(0, bool)
+    print(f"{chr(13) if len(clouds) > 1000 else ''}GPC kept {keep.mean():.1%} of the points of {len(clouds)} clouds"
+          + (f"; {emptied} clouds it would empty are kept whole" if emptied else ""), file=sys.stderr)
+    return keep
+
+
+def gpc_check(n_frames=120, noise=0.01, stray=0.01, edge=0.5, seed=0):
+    """sec:supp_gpc's claim on noisy toy clouds (data.py --gpc-check): test subjects' frames seen by sensor 0 with
+    LiDAR-like noise (`noise` m, a fraction `stray` of stray pixels, mixed pixels on a fraction `edge` of the
+    silhouette), kept by background elimination alone. For the raw cloud, GPC of it and the toy's own segmentation
+    (segment_human), the chamfer distance to the visible body surface (the back-projected noise-free depth): the
+    mean of points -> surface (|capsule_sdf|) and surface -> nearest point, and the share of points off the body by
+    more than 5 cm. Prints a table and returns {cloud: (chamfer mm, outlier share, points)}."""
+    rng, sensor = np.random.default_rng(seed), make_sensors(0.5)[0]
+    K, T_ext, ref = sensor["K"], sensor["T_ext"], sensor["ref_depth"]
+    stats = {"raw": [], "GPC(raw)": [], "segment_human": []}
+    jobs = [(sid, a) for sid in TEST_SUBJECTS for a in FAMILIES]
+    for k in range(n_frames):
+        sid, a = jobs[k % len(jobs)]
+        sub = make_subject(sid)
+        _, _, P, G = make_motion(a, sub, k // len(jobs), 12, seed)
+        ends = capsule_ends(P, G, sub["scale"])[-1]
+        depth, clean, mask = render_depth(sensor, ends, sub["radii"], rng, noise=noise, stray=stray, edge=edge)
+        surface = torch.as_tensor(back_project(clean, np.flatnonzero(mask), K, T_ext), dtype=torch.float32)
+        D = np.where(np.abs(depth - ref) < 0.05, 0.0, depth)
+        raw = back_project(D, np.flatnonzero(D > 0), K, T_ext)
+        seg = segment_human(depth, ref, K, T_ext)
+        for name, cloud in (("raw", raw), ("GPC(raw)", raw[gpc(raw)]), ("segment_human", seg)):
+            off = np.abs(capsule_sdf(cloud, ends, sub["radii"]))
+            back = torch.cdist(surface, torch.as_tensor(cloud, dtype=torch.float32)).min(1).values.mean().item()
+            stats[name].append((500 * (off.mean() + back), (off > 0.05).mean(), len(cloud)))
+        if (k + 1) % 20 == 0:
+            print(f"\rGPC check: {k + 1}/{n_frames} frames", end="", file=sys.stderr, flush=True)
+    out = {name: tuple(np.mean(v, 0)) for name, v in stats.items()}
+    print(file=sys.stderr)
+    print(f"sec:supp_gpc on {n_frames} noisy frames of test subjects {TEST_SUBJECTS} by sensor 0 (noise {noise * 1000:g} "
+          f"mm, stray pixels {stray:.1%}, mixed edge pixels {edge:.0%}):")
+    print(f"{'cloud':<15} {'chamfer to the body (mm)':>25} {'points off the body > 5 cm':>27} {'points':>7}")
+    for name, (ch, off, n) in out.items():
+        print(f"{name:<15} {ch:>25.1f} {off:>27.1%} {n:>7.0f}")
+    return out
 
 
 # -----------------------------------------------------------------------------
@@ -949,18 +1010,23 @@ class WindowDataset(torch.utils.data.Dataset):
     (T-1, J, 9) the poses of the first T-1 frames, target (J, 9) the last frame's, and sequence, action, subject,
     frame (the last frame's index in its sequence). Consecutive indices in one sequence are consecutive windows."""
 
-    def _setup(self, clouds, pose, seq_lengths, actions, subjects, names, parents, T, N, seed, fps_cache=None):
+    def _setup(self, clouds, pose, seq_lengths, actions, subjects, names, parents, T, N, seed, fps_cache=None,
+               gpc=False):
         self.T, self.N, self.parents, self.J = T, N, tuple(int(p) for p in parents), len(parents)
         if min(seq_lengths) < T:
             raise ValueError(f"{type(self).__name__}: a sequence has {min(seq_lengths)} frames, fewer than T = {T}")
-        self._clouds = clouds                                       # list over frames of (n, 3) float32, world frame
         z = load_cache(fps_cache) if fps_cache else None            # FPS results for this N, saved earlier
+        if gpc:                                                     # sec:supp_gpc before FPS; masks cached with it
+            keep = z["gpc_keep"] if z is not None and "gpc_keep" in z else gpc_masks(clouds)
+            clouds = np.split(np.concatenate(clouds)[keep], np.cumsum(
+                [k.sum() for k in np.split(keep, np.cumsum([len(c) for c in clouds])[:-1])])[:-1])
+        self._clouds = clouds                                       # list over frames of (n, 3) float32, world frame
         if z is not None:
             pts, self.n_padded = z["points"], int(z["n_padded"])
         else:
             pts, self.n_padded = _subsample(clouds, N, seed)
             if fps_cache:
-                savez_atomic(fps_cache, points=pts, n_padded=self.n_padded)
+                savez_atomic(fps_cache, points=pts, n_padded=self.n_padded, **({"gpc_keep": keep} if gpc else {}))
         center = pts.mean(1)                                        # (F, 3)
         self._points = torch.from_numpy(pts - center[:, None])      # (F, N, 3)
         self._center = torch.from_numpy(center)
@@ -1009,11 +1075,12 @@ class ToyMVPose3D(WindowDataset):
     family, sensor 0) or "novel_sensor" (the test subjects' first takes from sensor poses no training take used);
     the subjects of train, val and test are disjoint. size: "tiny" (seconds, for tests), "default", "full";
     views: sensors per take, fused (1 as in the paper's experiments; each count is its own cache file).
-    FPS down to N runs at load time, so N can change without rebuilding."""
+    FPS down to N runs at load time, so N can change without rebuilding; gpc=True filters every cloud with GPC
+    (sec:supp_gpc) before FPS, cached beside the plain FPS results."""
 
     actions = list(FAMILIES)
 
-    def __init__(self, split, T=4, N=256, views=1, size="default", seed=0, root="data_cache", workers=2):
+    def __init__(self, split, T=4, N=256, views=1, size="default", seed=0, root="data_cache", workers=2, gpc=False):
         if split not in SPLITS:
             raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
         if size not in SIZES:
@@ -1035,7 +1102,7 @@ class ToyMVPose3D(WindowDataset):
         names = [f"S{subj[s]:02d}_{FAMILIES[act[s]]}_{z['seq_take'][s]}" for s in keep]
         self._setup([np.concatenate(per[views * f:views * f + views]) for f in frames], z["pose"][frames],
                     z["seq_lengths"][keep], [FAMILIES[act[s]] for s in keep], [int(subj[s]) for s in keep],
-                    names, PARENTS, T, N, seed, fps_cache=path[:-4] + f"_{split}_N{N}_fps.npz")
+                    names, PARENTS, T, N, seed, fps_cache=path[:-4] + f"_{split}_N{N}{'_gpc' * gpc}_fps.npz", gpc=gpc)
         self.sensors = z["seq_sensor"][keep]                        # (S, views, 3) sensor positions per sequence
 
 
@@ -1069,9 +1136,10 @@ def check_rotations(path, R, tol=1e-3):
 
 class NpzSequences(WindowDataset):
     """Sequences from one .npz (NPZ_LAYOUT), validated with clear errors; the same items as ToyMVPose3D.
-    Without `rotations`, the 6D part of the pose is the identity's (and the angular error is meaningless)."""
+    Without `rotations`, the 6D part of the pose is the identity's (and the angular error is meaningless).
+    gpc=True filters every cloud with GPC (sec:supp_gpc) before FPS."""
 
-    def __init__(self, path, T=4, N=256, seed=0):
+    def __init__(self, path, T=4, N=256, seed=0, gpc=False):
         z, sizes_of = read_npz(path), {}                            # sizes_of: letter -> (size, key it came from)
 
         def get(key, shape, kinds, optional=False):
@@ -1127,7 +1195,7 @@ class NpzSequences(WindowDataset):
         self._setup(np.split(points.astype(np.float32), np.cumsum(sizes)[:-1]), pose_vector(joints, R), lengths,
                     [str(act[s]) if act is not None else "" for s in starts],
                     [int(subj[s]) if subj is not None else -1 for s in starts],
-                    [f"seq{int(seq[s])}" for s in starts], parents, T, N, seed)
+                    [f"seq{int(seq[s])}" for s in starts], parents, T, N, seed, gpc=gpc)
 
 
 # -----------------------------------------------------------------------------
@@ -1342,8 +1410,12 @@ if __name__ == "__main__":
                     "mocap_framerate), one sequence each, rendered by the toy's bodies and sensors")
     ap.add_argument("--out", metavar="OUT.npz", help="--render-amass: the output, in the layout of NpzSequences")
     ap.add_argument("--fixed-sensor", action="store_true", help="--render-amass: the fixed sensors, not random ones")
+    ap.add_argument("--gpc-check", type=int, metavar="FRAMES", help="measure GPC (sec:supp_gpc) on FRAMES noisy "
+                    "frames: the chamfer distance to the body surface before and after")
     args = ap.parse_args()
-    if not (args.build or args.show or args.render_amass):
+    if args.gpc_check:
+        gpc_check(args.gpc_check, seed=args.seed)
+    if not (args.build or args.show or args.render_amass or args.gpc_check):
         ap.print_help()
     if args.render_amass:
         if not args.out:

@@ -35,7 +35,7 @@ import torch
 import data
 from point2pose import PRESETS, Point2Pose, Point2PoseConfig, Point2PoseTracker, angular_error, mpjpe
 from point2pose import NONNEGATIVE, POSITIVE, Range
-from train import ArgumentParser, CheckpointError, load_checkpoint, make_dataset, number, probe_dir, resolve_device
+from train import ArgumentParser, CheckpointError, _bool, load_checkpoint, make_dataset, number, probe_dir, resolve_device
 
 NAMES = {"dm": "Point2Pose_DM", "cfm": "Point2Pose_OT-CFM", "movin": "MOVIN"}
 
@@ -73,7 +73,7 @@ def test_set(args, run, T, N, split="test"):
     try:
         return make_dataset(args.dataset or run.get("dataset", "toy"), split, T, N,
                             size=args.data_size or run.get("data_size", "default"), views=run.get("views", 1),
-                            root=args.data_root)
+                            root=args.data_root, gpc=run.get("gpc", False) if args.gpc is None else args.gpc)
     except ValueError as e:
         fail(str(e))
 
@@ -552,6 +552,8 @@ def build_parser():
     p.add_argument("--dataset", default=None, help="toy or npz:[TRAIN.npz,]TEST.npz (default: the checkpoint's)")
     p.add_argument("--data-size", default=None, choices=("tiny", "default", "full"), help="default: the checkpoint's")
     p.add_argument("--data-root", default="data_cache")
+    p.add_argument("--gpc", type=_bool, nargs="?", const=True, default=None, metavar="BOOL",
+                   help="filter the test clouds with GPC (sec:supp_gpc) before FPS (default: as the checkpoint trained)")
     p.add_argument("--no-generalisation", action="store_true",
                    help="skip the seen/unseen-family and fixed/novel-sensor protocols printed after the main table")
     p.add_argument("--max-seqs", type=number(POSITIVE), default=None, help="evaluate this many test sequences, evenly spread (default: all)")

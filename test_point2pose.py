@@ -862,7 +862,22 @@ def test_gpc_removes_a_planted_stray_cluster_and_keeps_the_body():
     assert not keep[len(body):len(body) + 40].any() and keep[len(body) + 40:].mean() < 0.2
 
 
-# --- the dataset ---------------------------------------------------------------------------------------------
+
+def test_gpc_brings_noisy_clouds_back_to_the_body_surface():
+    # sec:supp_gpc: "effectively eliminates noisy points"; stray and mixed pixels put raw clouds far off the body
+    out = data.gpc_check(n_frames=4)
+    assert out["GPC(raw)"][0] < 0.2 * out["raw"][0] and out["GPC(raw)"][1] < 0.5 * out["raw"][1]
+
+
+def test_gpc_dataset_filters_every_cloud_before_fps_and_caches_the_masks(tiny_root, tiny_train):
+    plain = tiny_train
+    filtered = data.ToyMVPose3D("train", T=4, N=64, size="tiny", root=tiny_root, gpc=True)
+    again = data.ToyMVPose3D("train", T=4, N=64, size="tiny", root=tiny_root, gpc=True)   # from the cache
+    for f in range(0, 12, 5):
+        c = plain.raw_cloud(0, f)
+        np.testing.assert_array_equal(filtered.raw_cloud(0, f), c[data.gpc(c)] if data.gpc(c).any() else c)
+    np.testing.assert_array_equal(again._points.numpy(), filtered._points.numpy())
+    assert len(filtered) == len(plain)
 
 def test_dataset_items_have_the_documented_shapes(tiny_train):
     ds = tiny_train

@@ -204,19 +204,20 @@ def load_checkpoint(path, device="cpu"):
 
 
 @functools.lru_cache(maxsize=8)  # read-only; sample.py --tables and the tests load each set once per process
-def make_dataset(spec, split, T, N, size="default", views=1, root="data_cache"):
+def make_dataset(spec, split, T, N, size="default", views=1, root="data_cache", gpc=False):
     """--dataset toy -> ToyMVPose3D(split): "train", "val" (chooses best.pt), "test" or "novel_sensor".
     npz:TRAIN.npz,VAL.npz -> NpzSequences: training reads the first file and validates on the second;
-    evaluation (split "test") reads the last file named, so sample.py takes npz:TEST.npz."""
+    evaluation (split "test") reads the last file named, so sample.py takes npz:TEST.npz. gpc: sec:supp_gpc
+    on every cloud before FPS."""
     if spec == "toy":
-        return data.ToyMVPose3D(split, T=T, N=N, views=views, size=size, root=root)
+        return data.ToyMVPose3D(split, T=T, N=N, views=views, size=size, root=root, gpc=gpc)
     if spec.startswith("npz:"):
         paths = spec[4:].split(",")
         if split in ("train", "val") and len(paths) != 2:
             raise SystemExit(f"error: training on npz data needs --dataset npz:TRAIN.npz,VAL.npz, got {spec!r}")
         if split == "novel_sensor":
             raise SystemExit("error: the novel_sensor split exists only for the toy data")
-        return data.NpzSequences({"train": paths[0], "val": paths[-1]}.get(split, paths[-1]), T=T, N=N)
+        return data.NpzSequences({"train": paths[0], "val": paths[-1]}.get(split, paths[-1]), T=T, N=N, gpc=gpc)
     raise SystemExit(f"error: --dataset must be toy or npz:TRAIN.npz,VAL.npz, got {spec!r}")
 
 
@@ -428,6 +429,9 @@ def build_parser():
     p.add_argument("--views", type=number(Range(1, 4)), default=None,
                    help="toy sensors fused per frame, 1 to 4 (default: 1, as in the paper)")
     p.add_argument("--data-root", default="data_cache", help="cache folder of the toy data (default: data_cache)")
+    p.add_argument("--gpc", action="store_true", default=None,
+                   help="filter every cloud with GPC (sec:supp_gpc, data.gpc) before FPS, as the paper does for the "
+                        "noisy LiDARHuman26M; recorded in the checkpoint, so sample.py applies it too")
     p.add_argument("--eval-every", type=number(POSITIVE), default=200,
                    help="steps between validation lines and checkpoints (default: 200)")
     p.add_argument("--val-windows", type=number(POSITIVE), default=256, help="windows of the val split in each validation (default: 256)")
@@ -478,7 +482,7 @@ def main(argv=None):
         except ValueError as e:  # fields that do not fit together, e.g. --N 16 under the G = 32 patches
             parser.error(str(e))
         run = {"preset": args.preset}
-    for k, default in (("seed", 0), ("dataset", "toy"), ("data_size", "default"), ("views", 1)):
+    for k, default in (("seed", 0), ("dataset", "toy"), ("data_size", "default"), ("views", 1), ("gpc", False)):
         if getattr(args, k) is not None:
             run[k] = getattr(args, k)
         run.setdefault(k, default)
@@ -494,7 +498,7 @@ def main(argv=None):
     # test split, which only sample.py reads). The toy world is the same for every --seed.
     t0 = time.time()
     check_out(args.out, args.resume, args.overwrite)
-    kw = dict(size=run["data_size"], views=run["views"], root=args.data_root)
+    kw = dict(size=run["data_size"], views=run["views"], root=args.data_root, gpc=run["gpc"])
     run["val_split"] = "val"
     try:  # a malformed npz, or sequences shorter than T: one line, nothing written
         train_ds = make_dataset(run["dataset"], "train", cfg.T, cfg.N, **kw)
