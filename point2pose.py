@@ -12,7 +12,7 @@ The paper's baseline MOVIN (Jang et al. 2023) is the last model, class Movin; bu
 import math
 import numbers
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 import torch
@@ -23,65 +23,70 @@ import torch.nn.functional as F
 SMPL_PARENTS = (-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 20, 21)
 
 
+def _f(default, help):
+    """A config field whose help text (its paper symbol and meaning) reaches train.py --help."""
+    return field(default=default, metadata={"help": help})
+
+
 @dataclass
 class Point2PoseConfig:
     # inputs (subsec:method_preliminaries, subsec:exp_imple)
-    T: int = 4                          # frames per window: T point clouds, T-1 history poses
-    N: int = 256                        # points per frame after FPS
-    J: int = 24                         # joints
-    parents: tuple = SMPL_PARENTS       # skeleton for the ST-GCN graph (a file's own for other skeletons)
+    T: int = _f(4, "T: frames per window: T point clouds, T-1 history poses")
+    N: int = _f(256, "N: points per frame after FPS")
+    J: int = _f(24, "J: joints")
+    parents: tuple = _f(SMPL_PARENTS, "skeleton for the ST-GCN graph (a file's own for other skeletons)")
     # spatio-temporal point cloud encoder (subsec:method_pc_enc)
-    G: int = 32                         # patch centres by FPS (Point-BERT)
-    M: int = 16                         # points per patch: the centre and its M-1 nearest neighbours
-    k1: int = 64                        # F_local width (mini-PointNet)
-    k2: int = 64                        # F_global width (PointNet++ SSG)
-    sa_radius: float = 0.2              # PointNet++ ball-query radius (metres)
-    sa_nsample: int = 16                # PointNet++ points per ball
-    d_model: int = 128                  # width of the temporal / spatial MHSA
-    n_head: int = 4                     # heads in every attention
-    k_p: int = 128                      # F_p^st width
+    G: int = _f(32, "G: patch centres by FPS (Point-BERT)")
+    M: int = _f(16, "M: points per patch: the centre and its M-1 nearest neighbours")
+    k1: int = _f(64, "k_1: F_local width (mini-PointNet)")
+    k2: int = _f(64, "k_2: F_global width (PointNet++ SSG)")
+    sa_radius: float = _f(0.2, "PointNet++ ball-query radius (metres)")
+    sa_nsample: int = _f(16, "PointNet++ points per ball")
+    d_model: int = _f(128, "width of the temporal / spatial MHSA")
+    n_head: int = _f(4, "heads in every attention")
+    k_p: int = _f(128, "k_p: F_p^st width")
     # joint-wise pose-point feature encoder (subsec:method_imu_enc)
-    gcn_width: int = 64                 # ST-GCN channels
-    gcn_blocks: int = 2                 # ST-GCN blocks
-    k_x: int = 64                       # F_x width
+    gcn_width: int = _f(64, "ST-GCN channels")
+    gcn_blocks: int = _f(2, "ST-GCN blocks")
+    k_x: int = _f(64, "k_x: F_x width")
     # factorized generative pose regressor (subsec:method_imu_reg)
-    d_denoiser: int = 128               # width of the cross-attention denoisers
-    denoiser_blocks: int = 1            # cross-attention blocks per denoiser (the paper writes one Attn)
-    generative: str = "cfm"             # "dm" (Point2Pose_DM) or "cfm" (Point2Pose_OT-CFM)
-    I: int = 20                         # sampling iterations
-    schedule: str = "cosine"            # DM noise schedule: "cosine" (abar_I ~ 0) or "linear" (1e-4..0.02)
-    eta: float = 1.0                    # DDIM eta; 1.0 is sigma_t as eq:dm_inference_perturb_coord writes it
-    sigma: float = 0.01                 # OT-CFM fixed noise sigma (Noise perturbation mechanism)
-    cfm_sampler: str = "literal"        # "literal": eq:cfm_inference_perturb, fresh noise per window;
-                                        # "literal_batch_ot": OT-paired over the batch; "euler": ODE (see sample)
-    rotation_residual: bool = True      # eq:rotation_attn's R_noisy + f (the CPU preset turns it off)
-    history_residual: str = "none"      # not in the paper: X_pred = gate * anchor + f, anchor "velocity" or "last"
-    history_noise_p: float = 0.0        # not in the paper: training histories replaced by N(0, I) (--init noise)
-    history_jitter: float = 0.0         # not in the paper: max std of a per-window offset on training histories
-    history_turn_p: float = 0.0         # not in the paper: training histories (not cloud or target) turned about z
-    train_i_closed: bool = True         # training i uniform on [0, I] as written; False: the levels sampling visits
-    heading_frame: bool = False         # not in the paper: clouds and poses turned into the last pose's heading
-    heading_jitter: float = 0.0         # not in the paper: training std (rad) of a random turn of that frame
+    d_denoiser: int = _f(128, "width of the cross-attention denoisers")
+    denoiser_blocks: int = _f(1, "cross-attention blocks per denoiser (the paper writes one Attn)")
+    generative: str = _f("cfm", "'dm' (Point2Pose_DM) or 'cfm' (Point2Pose_OT-CFM)")
+    I: int = _f(20, "I: sampling iterations")
+    schedule: str = _f("cosine", "DM noise schedule: 'cosine' (abar_I ~ 0) or 'linear' (1e-4..0.02)")
+    eta: float = _f(1.0, "eta: DDIM eta; 1.0 is sigma_t as eq:dm_inference_perturb_coord writes it")
+    sigma: float = _f(0.01, "sigma: OT-CFM fixed noise sigma (Noise perturbation mechanism)")
+    cfm_sampler: str = _f("literal", "OT-CFM sampler. 'literal': eq:cfm_inference_perturb, fresh noise per window; "
+                                     "'literal_batch_ot': OT-paired over the batch; 'euler': the ODE (see sample)")
+    rotation_residual: bool = _f(True, "eq:rotation_attn's R_noisy + f (the CPU preset turns it off)")
+    history_residual: str = _f("none", "not in the paper: X_pred = gate * anchor + f, anchor 'velocity' or 'last'")
+    history_noise_p: float = _f(0.0, "not in the paper: training histories replaced by N(0, I) (--init noise)")
+    history_jitter: float = _f(0.0, "not in the paper: max std of a per-window offset on training histories")
+    history_turn_p: float = _f(0.0, "not in the paper: training histories (not cloud or target) turned about z")
+    train_i_closed: bool = _f(True, "training i uniform on [0, I] as written; False: the levels sampling visits")
+    heading_frame: bool = _f(False, "not in the paper: clouds and poses turned into the last pose's heading")
+    heading_jitter: float = _f(0.0, "not in the paper: training std (rad) of a random turn of that frame")
     # ablations of tab:ablation and tab:supp_ablation
-    no_global: bool = False             # (a) w/o global feature: F_p = F_local
-    no_local: bool = False              # (b) w/o local feature: F_p = Duplicate(F_global, G)
-    no_temporal_attn: bool = False      # (c) average pooling over T instead of temporal MHSA
-    no_spatial_attn: bool = False       # (d) average pooling over G instead of spatial MHSA
-    no_pose_point: bool = False         # (e) w/o pose-point feature encoder: F_px = Duplicate(F_p^st, J); no
-                                        # heading frame either (to_heading_frame)
-    joint_denoiser: bool = False        # (f) one denoiser for [J; R] instead of the factorized pair
-    pc_last_frame_only: bool = False    # tab:supp_ablation: the point cloud encoder sees only the last frame
-    regression: bool = False            # non-generative baseline: same encoders, X regressed in one pass
+    no_global: bool = _f(False, "(a) w/o global feature: F_p = F_local")
+    no_local: bool = _f(False, "(b) w/o local feature: F_p = Duplicate(F_global, G)")
+    no_temporal_attn: bool = _f(False, "(c) average pooling over T instead of temporal MHSA")
+    no_spatial_attn: bool = _f(False, "(d) average pooling over G instead of spatial MHSA")
+    no_pose_point: bool = _f(False, "(e) w/o pose-point feature encoder: F_px = Duplicate(F_p^st, J); no heading "
+                                    "frame either (to_heading_frame)")
+    joint_denoiser: bool = _f(False, "(f) one denoiser for [J; R] instead of the factorized pair")
+    pc_last_frame_only: bool = _f(False, "tab:supp_ablation: the point cloud encoder sees only the last frame")
+    regression: bool = _f(False, "non-generative baseline: same encoders, X regressed in one pass")
     # MOVIN (Jang et al. 2023), the baseline of tab:cmp_baselines and tab:cmp_baselines_ar (class Movin)
-    model: str = "point2pose"           # "point2pose" or "movin"; build_model reads it
-    z_dim: int = 32                     # MOVIN: size of the CVAE latent z
-    beta: float = 0.01                  # MOVIN: weight of KL(q(z | X_t, c) || p(z | c)) in the loss
-    experts: int = 4                    # MOVIN: experts of the mixture-of-experts pose generator
+    model: str = _f("point2pose", "'point2pose' or 'movin'; build_model reads it")
+    z_dim: int = _f(32, "MOVIN: size of the CVAE latent z")
+    beta: float = _f(0.01, "MOVIN: weight of KL(q(z | X_t, c) || p(z | c)) in the loss")
+    experts: int = _f(4, "MOVIN: experts of the mixture-of-experts pose generator")
     # optimisation (subsec:exp_imple, sec:supp_exp_detail)
-    lr: float = 1e-4                    # AdamW rate, halved after 2/3 of the epochs (sec:supp_exp_detail)
-    weight_decay: float = 1e-4          # AdamW weight decay
-    batch_size: int = 32
-    epochs: int = 30                    # "30 epochs, halving the learning rate after 20 epochs"
+    lr: float = _f(1e-4, "AdamW rate, halved after 2/3 of the epochs (sec:supp_exp_detail)")
+    weight_decay: float = _f(1e-4, "AdamW weight decay")
+    batch_size: int = _f(32, "training windows per step (sec:supp_exp_detail)")
+    epochs: int = _f(30, "'30 epochs, halving the learning rate after 20 epochs'")
 
     def __post_init__(self):
         """One ValueError naming the first bad field: FIELD_RANGES, FIELD_CHOICES, then how fields fit together."""

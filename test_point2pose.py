@@ -1124,8 +1124,10 @@ def test_help_lists_every_config_field(capsys):
         train.main(["--help"])
     assert e.value.code == 0
     text = capsys.readouterr().out
+    flat = " ".join(text.split())
     for f in dataclasses.fields(point2pose.Point2PoseConfig):
         assert "--" + f.name.replace("_", "-") in text
+        assert " ".join(f.metadata["help"].split()) in flat               # its paper symbol and meaning
     with pytest.raises(SystemExit):
         sample.main(["--help"])
     assert "--history" in capsys.readouterr().out
