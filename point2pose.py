@@ -566,12 +566,8 @@ class Denoiser(nn.Module):
     from e_J alone.
 
     eq:rotation_attn adds R_noisy to the rotation denoiser's output ("empirically induced ... for better
-    performance"). Here that residual is a flag, off by default: at the noisy levels, which are most of
-    the draws of i, R_noisy is mostly noise and the output would have to cancel it. Measured on one fixed
-    batch of 8 (default widths, 300 AdamW steps at lr 1e-3, DM): rotation loss 0.11 without the residual,
-    1.0 with it (about what predicting the mean rotation gives), coordinates unaffected. Note that in the
-    paper's literal formula f^W(Attn(Q, K, V)) sees R_noisy only through the attention weights, so it
-    cannot cancel it at all."""
+    performance"); `residual` is rotation_residual, on as written and off in the cpu preset, since at the
+    noisy levels R_noisy is mostly noise that the output would have to cancel (README ambiguity 12)."""
 
     def __init__(self, cfg, d_x, d_ctx, residual):
         super().__init__()
@@ -822,12 +818,8 @@ class Point2Pose(nn.Module):
 
         With an anchor (history_residual "velocity" or "last"; not in the paper, off by default) the
         denoisers predict the change from it: X_pred = g * anchor + f, with a per-joint gate g (`gate_weight`),
-        the same kind of skip as eq:rotation_attn's residual, taken from the history. Measured (README): with
-        ground-truth history it reaches 5.6 mm where the paper's model reaches ~40 mm in a CPU run, but the
-        model then learns to extrapolate the history and not to read the cloud, and under its own predictions
-        (`sample.py --history ar`) the extrapolation integrates its errors: 442 mm, 4x repeating the last
-        frame, against ~70 mm without the skip. Training on offset histories or on its own rollouts did
-        not teach it to correct from the cloud."""
+        the same kind of skip as eq:rotation_attn's residual, taken from the history; it extrapolates well
+        from true histories and integrates its own errors in rollouts (README ambiguity 15)."""
         i = torch.as_tensor(i, device=x_noisy.device).expand(x_noisy.shape[0])
         e = embeddings(i, self.cfg.J)                                     # (B, J, 6)
         skip = torch.zeros_like(x_noisy) if anchor is None else self.gate_weight(f_px) * anchor  # (B, J, 9)
@@ -862,16 +854,14 @@ class Point2Pose(nn.Module):
         return torch.cat([j_pred, r if skip is None else skip[..., 3:] + r], -1)
 
     def gate_weight(self, f_px):
-        """history_residual's gate g = sigmoid(5 Linear(F_px)) (B, J, 1). Starting at 0.95 cost a 5% shrink of
-        every joint that the denoiser had to undo, and the logit took thousands of steps to move; the factor
-        5 lets it open fully, or close on a noise history, within a few hundred."""
+        """history_residual's gate g = sigmoid(5 Linear(F_px)) (B, J, 1); the factor 5 lets the gate open fully,
+        or close on a noise history, within a few hundred steps."""
         return torch.sigmoid(5 * self.gate(f_px))
 
     def anchor(self, history):
         """The skip of history_residual (B, J, 9), or None: "last" is the last history pose X_(T-1);
         "velocity" extrapolates it at constant velocity, 2 X_(T-1) - X_(T-2) (X_(T-1) when the history
-        has one frame). With "last" the denoiser has to learn the velocity from the ST-GCN
-        features, and on the toy data it stayed at ~15 mm (repeat-last 12 mm, constant velocity 3 mm)."""
+        has one frame); with "last" the velocity has to come from the ST-GCN features."""
         mode = self.cfg.history_residual
         if mode == "none" or self.cfg.no_pose_point:
             return None
@@ -883,12 +873,10 @@ class Point2Pose(nn.Module):
         """Training-time history corruption (not in the paper), the errors of an autoregressive run:
         - with probability history_turn_p the whole history turns about z by an angle ~ U(-pi, pi), while the
           clouds and the target do not: a rollout whose heading went wrong, which the model must read back
-          from the cloud. Without it, `--init noise` rollouts often locked onto the body seen from behind
-          (heading off by 94-177 degrees to the end: 11 of 36 sequences at 3 epochs, 1 of 36 with p = 0.2,
-          README "What was tried");
+          from the cloud (without it, `--init noise` rollouts can lock onto the body seen from behind);
         - a constant offset of std u * history_jitter (u ~ U(0, 1));
         - with probability history_noise_p, N(0, I) instead, as `sample.py --init noise` starts
-          (tab:cmp_lack_prior)."""
+          (tab:cmp_lack_prior). README ambiguity 14."""
         cfg = self.cfg
         B, dev = history.shape[0], history.device
         if cfg.history_turn_p > 0:
@@ -906,15 +894,11 @@ class Point2Pose(nn.Module):
         """heading_frame (not in the paper): turn the clouds (B, T, N, 3) and the history (B, T-1, J, 9) about z
         by R_z(-psi), psi the heading of the last history pose's root (`heading_rotation`), so that the model
         always sees the body facing one way; predictions are turned back. Returns points, history, R_z (or
-        None when off). Why: a subject's heading is uniform over 360 degrees in the world frame, and even a
-        plain PointNet regressing the pose from the cloud sat at the mean pose (~200 mm) for its first 600
-        steps, while in the heading frame it was at 126 mm after 250 (README). In a rollout the heading
-        comes from the model's own last prediction, so training (train=True) turns the frame by a random
-        N(0, heading_jitter^2) angle, clouds and poses together: an augmentation of the frame (autoregressive
-        MPJPE 85 mm without the turn, 70 mm with it, README). A history whose heading disagrees with the
-        cloud is `augment_history`'s history_turn_p. Ablation (e) turns the frame off as well: the angle is
-        read from the history, which (e) must not see, so (e) differs from Ours in the encoder and in this
-        frame; heading_frame=False alone ("Ours w/o heading frame" in sample.py) separates the two."""
+        None when off). Why: a subject's heading is uniform over 360 degrees in the world frame, which a small
+        model learns slowly (README ambiguity 13). In a rollout the heading comes from the model's own last
+        prediction, so training (train=True) turns the frame by a random N(0, heading_jitter^2) angle, clouds
+        and poses together. Ablation (e) turns the frame off as well, since the angle is read from the history
+        that (e) must not see; heading_frame=False alone ("Ours w/o heading frame") separates the two."""
         if not self.cfg.heading_frame or self.cfg.no_pose_point:          # ablation (e) sees no history at all
             return points, history, None
         turn = None
