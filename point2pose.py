@@ -195,9 +195,16 @@ def farthest_point_sample(points, n):
     index is the point farthest from those already chosen, the first such index on ties.
     """
     _check_cloud(points)
+    if n > points.shape[1]:
+        raise ValueError(f"farthest_point_sample: asked for n={n} points from a cloud of N={points.shape[1]}")
+    return _fps(points, n)
+
+
+def _fps(points, n):
+    """farthest_point_sample without the input checks, for the model's own clouds (checked once by
+    `check_inputs`): the finiteness scan reads a value back to the host, a wait for the GPU on CUDA. On CUDA
+    the loop is n device ops with nothing read back."""
     B, N, _ = points.shape
-    if n > N:
-        raise ValueError(f"farthest_point_sample: asked for n={n} points from a cloud of N={N}")
     if points.device.type == "cpu" and B <= 8:                            # few clouds: per-op overhead dominates
         return torch.from_numpy(_fps_numpy(points.detach().permute(2, 0, 1).numpy(), n))
     pt = points.detach().permute(2, 0, 1).contiguous()                    # (3, B, N): cheap reductions
@@ -257,6 +264,11 @@ def knn(query, points, k):
     _check_cloud(points)
     if k > points.shape[1]:
         raise ValueError(f"knn: k={k} is larger than the cloud (N={points.shape[1]})")
+    return _knn(query, points, k)
+
+
+def _knn(query, points, k):
+    """knn without the input checks (see `_fps`)."""
     return square_distance(query, points).topk(k, dim=-1, largest=False, sorted=True)[1]
 
 
@@ -423,9 +435,9 @@ class PointEncoder(nn.Module):
         patch (B, G, M), ball (B, G, sa_nsample) (no ball with no_global). They depend on distances only,
         so a turn about z (the heading frame) does not change them: they are found before the turn."""
         G, M = min(self.cfg.G, points.shape[1]), self.cfg.M
-        centre = farthest_point_sample(points, G)                         # (B, G)
+        centre = _fps(points, G)                                          # (B, G); inputs checked by the model
         centres = gather_points(points, centre)                           # (B, G, 3)
-        groups = {"centre": centre, "patch": knn(centres, points, M)}     # (B, G, M)
+        groups = {"centre": centre, "patch": _knn(centres, points, M)}    # (B, G, M)
         if not self.cfg.no_global:
             groups["ball"] = ball_query(centres, points, self.cfg.sa_radius, self.cfg.sa_nsample)
         return groups
@@ -688,8 +700,23 @@ def ot_pair(x0, x1):
     (B,) such that pairing x0[p[k]] with x1[k] minimises sum_k ||x0[p[k]] - x1[k]||^2, exactly."""
     if x0.dim() != 2 or x0.shape != x1.shape:
         raise ValueError(f"ot_pair needs two (B, D) tensors of one shape, got {tuple(x0.shape)}, {tuple(x1.shape)}")
-    C = square_distance(x0[None].double(), x1[None].double())[0]           # (B, B): rows x0, columns x1
-    return torch.from_numpy(_hungarian(C.cpu().numpy())).to(x0.device)
+    return ot_plans([(x0, x1)])[0]
+
+
+def ot_plans(pairs):
+    """`ot_pair` of each (x0, x1) of a list of pairs of one B -> LongTensor (len(pairs), B). The assignment runs
+    on the host: the (B, B) costs of all pairs come back in one copy (on CUDA one wait for the GPU, not one
+    per pair) and the plans go back in one."""
+    C = torch.stack([square_distance(x0[None].double(), x1[None].double())[0] for x0, x1 in pairs])  # (K, B, B)
+    return to_device(torch.from_numpy(np.stack([_hungarian(c) for c in C.cpu().numpy()])), pairs[0][0].device)
+
+
+def to_device(x, device):
+    """A host tensor x on device. To CUDA it goes through pinned memory with non_blocking, so the copy is
+    queued behind the GPU's work instead of waiting for it (a plain .to(cuda) from pageable memory waits)."""
+    if torch.device(device).type == "cuda":
+        return x.pin_memory().to(device, non_blocking=True)
+    return x.to(device)
 
 
 def cfm_perturb(z0, z1, t, sigma, eps):
@@ -753,10 +780,12 @@ class Point2Pose(nn.Module):
             nn.init.constant_(self.gate.bias, 1.2)                        # starts open: sigmoid(6) = 0.9975
         self.register_buffer("abar", ddpm_schedule(cfg.I, cfg.schedule).float())
 
-    def check_inputs(self, points, history, target=None):
+    def check_inputs(self, points, history, target=None, check_finite=True):
         """One ValueError line for bad input, before anything deep in torch can fail on it. Returns (points,
         history, target) in the model's dtype: float64 and float16 tensors are cast to it (float32 unless the
-        model was converted); integer and bool tensors are refused, as are non-tensors (a numpy array too)."""
+        model was converted); integer and bool tensors are refused, as are non-tensors (a numpy array too).
+        check_finite=False skips the NaN / inf scan, which reads a value back to the host (on CUDA a wait for
+        the GPU), for a caller whose data was checked when it loaded (train.py's training step)."""
         cfg, dtype = self.cfg, next(self.parameters()).dtype
         for name, x in (("points", points), ("history", history), ("target", target)):
             if x is None:
@@ -783,9 +812,9 @@ class Point2Pose(nn.Module):
             raise ValueError(f"target must be (B, J, 9) = {(B, cfg.J, 9)}, got {tuple(target.shape)}")
         out = []
         for name, x in (("points", points), ("history", history), ("target", target)):
-            if x is not None and not torch.isfinite(x).all():
+            if x is not None and check_finite and not torch.isfinite(x).all():
                 raise ValueError(f"{name} contains NaN or inf values")
-            if x is not None and not torch.isfinite(x.to(dtype)).all():
+            if x is not None and check_finite and x.dtype != dtype and not torch.isfinite(x.to(dtype)).all():
                 raise ValueError(f"{name} reaches {x.abs().max().item():.3g}, beyond the range of the model's {dtype}")
             out.append(None if x is None else x.to(dtype))
         return out
@@ -823,7 +852,8 @@ class Point2Pose(nn.Module):
         (`sample.py --history ar`) the extrapolation integrates its errors: 442 mm, 4x repeating the last
         frame, against ~70 mm without the skip. Training on offset histories or on its own rollouts did
         not teach it to correct from the cloud."""
-        i = torch.as_tensor(i, device=x_noisy.device).expand(x_noisy.shape[0])
+        B, dev = x_noisy.shape[0], x_noisy.device    # a number is filled on the device: no copy from the host
+        i = i.to(dev).expand(B) if torch.is_tensor(i) else torch.full((B,), i, device=dev)
         e = embeddings(i, self.cfg.J)                                     # (B, J, 6)
         skip = torch.zeros_like(x_noisy) if anchor is None else self.gate_weight(f_px) * anchor  # (B, J, 9)
         if self.cfg.joint_denoiser:
@@ -836,7 +866,7 @@ class Point2Pose(nn.Module):
         """What `denoise` computes from F_px, the anchor and the level alone, once for all of a window's levels
         (a list of numbers): the gated skip, the coordinate denoiser's keys, the F_px part of the rotation
         denoiser's context layer and each level's embedding term. -> a dict for `_denoise_prepared`."""
-        e = embeddings(torch.tensor(levels, dtype=torch.float32, device=f_px.device), self.cfg.J)   # (L, J, 6)
+        e = embeddings(to_device(torch.tensor(levels, dtype=torch.float32), f_px.device), self.cfg.J)   # (L, J, 6)
         prep = {"skip": None if anchor is None else self.gate_weight(f_px) * anchor}
         if self.cfg.joint_denoiser:
             return {**prep, "X": self.denoiser_X.keys(f_px), "eX": self.denoiser_X.query_e(e)}
@@ -927,9 +957,9 @@ class Point2Pose(nn.Module):
         eps (B, J, 9) is the noise to reorder, drawn from generator when None."""
         if eps is None:
             eps = torch.randn(x1.shape, generator=generator, device=x1.device)
-        z0 = torch.empty_like(x1)
-        for g in self._groups():
-            p = ot_pair(eps[..., g].flatten(1), x1[..., g].flatten(1))
+        z0, groups = torch.empty_like(x1), self._groups()
+        plans = ot_plans([(eps[..., g].flatten(1), x1[..., g].flatten(1)) for g in groups])   # (factors, B)
+        for g, p in zip(groups, plans):
             z0[..., g] = eps[p][..., g]
         return z0
 
@@ -941,25 +971,37 @@ class Point2Pose(nn.Module):
         t = (i.float() / self.cfg.I).view(-1, 1, 1)
         return cfm_perturb(self._ot_noise(x_gt, generator), x_gt, t, self.cfg.sigma, eps)
 
-    def loss(self, points, history, target, generator=None):
+    def loss(self, points, history, target, generator=None, rows=None, check_finite=True):
         """alg:algorithm_train: F_px, then i ~ Uniform, X_i = Perturb(X_gt, i), X_pred_i = denoise, eq:loss_fn.
 
         The paper draws i uniformly from [0, I]. By default we draw the levels the sampler visits: DM
         i in {1..I} (i = 0 is the clean pose, abar_0 = 1), OT-CFM i in {0..I-1} (i = I is the pose itself);
-        train_i_closed=True draws from all of {0..I}. Returns a scalar."""
+        train_i_closed=True draws from all of {0..I}. Returns a scalar.
+
+        rows (a slice, None: all): the rows of the batch whose loss this call computes, their mean. The random
+        draws and the OT plan of the perturbation are the whole batch's (they are cheap; the encoders and the
+        denoisers, which are not, see only `rows`), so K data-parallel processes that each take 1/K of a batch
+        give the one-process loss of that batch row for row (train.py under torchrun). check_finite: see
+        `check_inputs`."""
         cfg = self.cfg
-        points, history, target = self.check_inputs(points, history, target)
+        points, history, target = self.check_inputs(points, history, target, check_finite)
+        rows = slice(None) if rows is None else rows
         history = self.augment_history(history, generator)
-        groups = self.group_frames(points)                                # distances only: before the turn
+        groups = self.group_frames(points[rows])                          # distances only: before the turn
         points, history, Rz = self.to_heading_frame(points, history, generator, train=True)
         target = target if Rz is None else rotate_pose(target, Rz)
-        f_px, anchor = self.encode(points, history, groups), self.anchor(history)
+        f_px, anchor = self.encode(points[rows], history[rows], groups), self.anchor(history[rows])
         B = target.shape[0]
         if cfg.regression:
-            return pose_loss(self.denoise(torch.zeros_like(target), f_px, 0, anchor), target)
+            return pose_loss(self.denoise(torch.zeros_like(target[rows]), f_px, 0, anchor), target[rows])
         lo, hi = (0, cfg.I + 1) if cfg.train_i_closed else ((1, cfg.I + 1) if cfg.generative == "dm" else (0, cfg.I))
         i = torch.randint(lo, hi, (B,), generator=generator, device=target.device)
-        return pose_loss(self.denoise(self.perturb(target, i, generator), f_px, i, anchor), target)
+        x_noisy = self.perturb(target, i, generator)                      # (B, J, 9): the OT plan is the batch's
+        return pose_loss(self.denoise(x_noisy[rows], f_px, i[rows], anchor), target[rows])
+
+    def forward(self, points, history, target, generator=None, rows=None, check_finite=True):
+        """`loss`: DistributedDataParallel runs a module's forward, so under torchrun train.py calls the loss as this."""
+        return self.loss(points, history, target, generator, rows, check_finite)
 
     @torch.no_grad()
     def sample(self, points, history, method=None, generator=None, steps=None):
@@ -990,18 +1032,18 @@ class Point2Pose(nn.Module):
             raise ValueError(f"method must be 'dm' or 'cfm', got {method!r}")
         if isinstance(steps, bool) or not isinstance(steps, int) or not 1 <= steps <= cfg.I:
             raise ValueError(f"steps must be an integer in [1, I={cfg.I}], got {steps!r}")
-        points, history, _ = self.check_inputs(points, history)
-        scale = points.abs().max().item()
-        groups = self.group_frames(points)                                # distances only: before the turn
-        points, history, Rz = self.to_heading_frame(points, history)
+        inputs, history, _ = self.check_inputs(points, history)
+        groups = self.group_frames(inputs)                                # distances only: before the turn
+        points, history, Rz = self.to_heading_frame(inputs, history)
         x = self._sample(self.encode(points, history, groups), self.anchor(history), method, generator, steps)
-        return self._finish(x, Rz, scale)
+        return self._finish(x, Rz, inputs)
 
-    def _finish(self, x, Rz, scale):
-        """The prediction turned back out of the heading frame; a ValueError if it is not finite."""
+    def _finish(self, x, Rz, inputs):
+        """The prediction turned back out of the heading frame; a ValueError if it is not finite, naming the
+        inputs' scale (read back to the host only then)."""
         if not torch.isfinite(x).all():
-            raise ValueError(f"non-finite prediction: the input points reach {scale:.3g} m; the model expects "
-                             "metres, clouds centred per frame of about 1 m")
+            raise ValueError(f"non-finite prediction: the input points reach {inputs.abs().max().item():.3g} m; "
+                             "the model expects metres, clouds centred per frame of about 1 m")
         return x if Rz is None else rotate_pose(x, Rz.transpose(1, 2))
 
     def _window_noise(self, B, n, generator, device):
@@ -1096,7 +1138,7 @@ class Movin(nn.Module):
         cfg = self.cfg
         B, T, N, _ = points.shape
         flat = points.reshape(B * T, N, 3)
-        centres = gather_points(flat, farthest_point_sample(flat, min(cfg.G, N)))       # (BT, G, 3)
+        centres = gather_points(flat, _fps(flat, min(cfg.G, N)))                        # (BT, G, 3)
         ball = gather_points(flat, ball_query(centres, flat, cfg.sa_radius, cfg.sa_nsample))  # (BT, G, ns, 3)
         h = torch.cat([(ball - centres[:, :, None]) / cfg.sa_radius, ball], -1)          # (BT, G, ns, 6)
         h = torch.cat([maxpool(self.sa1(h), 2), centres], -1)                           # (BT, G, 131)
@@ -1121,22 +1163,28 @@ class Movin(nn.Module):
         mu, logvar = net(x).chunk(2, -1)
         return mu, logvar.clamp(-10, 4)
 
-    def terms(self, points, history, target, generator=None):
+    def terms(self, points, history, target, generator=None, rows=None, check_finite=True):
         """(reconstruction, KL): MSE(X_pred, X_gt) summed over a pose's J x 9 values / J, averaged over the batch,
-        with z = mu_q + sigma_q eps ~ q(z | X_t, c); and KL(q(z | X_t, c) || p(z | c))."""
-        points, history, target = self.check_inputs(points, history, target)
+        with z = mu_q + sigma_q eps ~ q(z | X_t, c); and KL(q(z | X_t, c) || p(z | c)). rows, check_finite:
+        as in Point2Pose.loss (eps is drawn for the whole batch, the model runs on `rows`)."""
+        points, history, target = self.check_inputs(points, history, target, check_finite)
+        rows = slice(None) if rows is None else rows
+        B = target.shape[0]
+        points, history, target = points[rows], history[rows], target[rows]
         c = self.encode(points, history)
         mu_q, logvar_q = self.gaussian(self.posterior, torch.cat([self.target_enc(target.flatten(1)), c], -1))
         mu_p, logvar_p = self.gaussian(self.prior, c)
-        eps = torch.randn(mu_q.shape, generator=generator, device=mu_q.device)
+        eps = torch.randn((B, self.cfg.z_dim), generator=generator, device=mu_q.device)[rows]
         x_pred = self.generate(mu_q + (0.5 * logvar_q).exp() * eps, c)
         rec = (x_pred - target).square().sum((-2, -1)).mean() / self.cfg.J
         return rec, gaussian_kl(mu_q, logvar_q, mu_p, logvar_p)
 
-    def loss(self, points, history, target, generator=None):
+    def loss(self, points, history, target, generator=None, rows=None, check_finite=True):
         """L = reconstruction + beta KL (the negative ELBO with a weighted KL). Returns a scalar."""
-        rec, kl = self.terms(points, history, target, generator)
+        rec, kl = self.terms(points, history, target, generator, rows, check_finite)
         return rec + self.cfg.beta * kl
+
+    forward = Point2Pose.forward
 
     @torch.no_grad()
     def sample(self, points, history, method=None, generator=None, steps=None):
@@ -1317,7 +1365,6 @@ class Point2PoseTracker:
             self._stage("denoiser", t0)
             self.history[r] = torch.cat([history[:, 1:], x[:, None]], 1)
             return x
-        scale = clouds.abs().max().item()
         points, hist, Rz = m.to_heading_frame(clouds, history)
         if self.keep_tokens:
             f_px = m.encode(None, hist, tokens=self.tokens[r])
@@ -1325,7 +1372,7 @@ class Point2PoseTracker:
             f_px = m.encode(points, hist, {k: v[r] for k, v in self.groups.items()})
         anchor = m.anchor(hist)
         t0 = self._stage("encoder", t0)
-        x = m._finish(m._sample(f_px, anchor, self.method, self.generator, self.steps), Rz, scale)
+        x = m._finish(m._sample(f_px, anchor, self.method, self.generator, self.steps), Rz, clouds)
         self._stage("denoiser", t0)
         self.history[r] = torch.cat([history[:, 1:], x[:, None]], 1)
         return x

@@ -609,6 +609,22 @@ def test_overfitting_one_batch_loss_falls_5x_and_sample_recovers_joints(generati
     assert err < 20.0, err
 
 
+@pytest.mark.parametrize("kw", [dict(generative="cfm"), dict(generative="dm", **point2pose.PRESETS["cpu"]),
+                                dict(model="movin")], ids=["cfm", "dm_cpu_preset", "movin"])
+def test_the_mean_of_the_losses_and_gradients_of_row_blocks_is_the_whole_batchs(kw):
+    model = point2pose.build_model(Point2PoseConfig(**SMALL, **kw))
+    P, H, X = batch(8, 4, 64)
+
+    def loss_and_grads(rows):
+        model.zero_grad()
+        loss = model.loss(P, H, X, generator=torch.Generator().manual_seed(1), rows=rows)
+        loss.backward()
+        return loss.detach(), [p.grad.clone() for p in model.parameters()]
+    whole, halves = loss_and_grads(None), [loss_and_grads(slice(k, k + 4)) for k in (0, 4)]
+    assert torch.allclose((halves[0][0] + halves[1][0]) / 2, whole[0], rtol=1e-5)   # OT plan and noise: the batch's
+    assert all(torch.allclose((a + b) / 2, g, rtol=1e-4, atol=1e-6) for a, b, g in zip(halves[0][1], halves[1][1], whole[1]))
+
+
 # ==================================================================================================== data.py
 
 @pytest.fixture(scope="module")
@@ -1238,6 +1254,34 @@ def test_resume_gives_the_same_losses(tmp_path, data_root):
     assert len(losses(full)) == 8 and losses(split) == losses(full)  # exactly, step by step
     a, b = (torch.load(p / "last.pt", weights_only=True)["model"] for p in (full, split))
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def torchrun(nproc, *args):
+    """train.py under `torchrun --standalone --nproc_per_node nproc`, one thread each: (exit code, output)."""
+    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(nproc),
+                        os.path.join(HERE, "train.py"), "--threads", "1", *map(str, args)], capture_output=True,
+                       text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    return r.returncode, r.stdout + r.stderr
+
+
+def test_two_torchrun_processes_stopped_and_resumed_give_the_one_process_losses(tmp_path, data_root):
+    one, two = tmp_path / "one", tmp_path / "two"
+    train.main(train_args(one, data_root, "--batch-size", "8", "--stop-after", "4"))   # builds the tiny set
+    code, out = torchrun(2, *train_args(two, data_root, "--batch-size", "8", "--stop-after", "2"))
+    assert code == 0 and out.count("stopped at step 2/") == 1, out   # rank 0 alone prints
+    code, out = torchrun(2, "--resume", "--out", two, "--data-root", data_root, "--stop-after", "4",
+                         "--log-every", "1", "--eval-every", "2")
+    assert code == 0 and "torchrun: 2 processes (gloo), each runs 4 rows of every batch of 8" in out, out
+    (steps_one, loss_one), (steps_two, loss_two) = zip(*losses(one)), zip(*losses(two))
+    assert steps_two == steps_one == (1, 2, 3, 4)   # one log line per step: rank 0 alone writes
+    assert np.allclose(loss_two, loss_one, rtol=1e-5, atol=0), (loss_two, loss_one)
+
+
+def test_a_global_batch_that_the_processes_cannot_share_evenly_is_refused(monkeypatch):
+    monkeypatch.setenv("WORLD_SIZE", "3")
+    with pytest.raises(SystemExit) as e:
+        train.init_distributed("cpu", 8)
+    assert "--batch-size 8 is the global batch; it must be divisible by the 3 processes" in str(e.value.code)
 
 
 def test_ctrl_c_saves_then_exits(tmp_path, data_root, monkeypatch):

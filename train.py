@@ -8,6 +8,7 @@ Train Point2Pose (WACV 2026) on the toy MVPose3D data, or on real data converted
     python train.py --resume --out runs/dm      # continue runs/dm/last.pt exactly where it stopped
     python train.py --bench                     # step time, samples/s, GFLOP/s against the matmul peak
     python train.py --model movin --out runs/movin   # the baseline MOVIN (tab:cmp_baselines), lr 1e-4, no schedule
+    torchrun --nproc_per_node K train.py --batch-size 32  # DDP: K processes (GPUs) share each global batch of 32
 
 The optimisation is the paper's (subsec:exp_imple, sec:supp_exp_detail): AdamW, weight decay 1e-4,
 batch 32, T = 4, N = 256, I = 20, and "30 epochs, halving the learning rate after 20 epochs", i.e.
@@ -23,20 +24,23 @@ the checkpoint, which is a plain dict read back with torch.load(..., weights_onl
 """
 
 import argparse
+import contextlib
 import dataclasses
 import functools
 import json
 import math
 import os
 import signal
-import sys
 import time
+import types
 
 import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel
 
 import data
 from point2pose import (FIELD_CHOICES, FIELD_RANGES, MOVIN_PRESETS, NONNEGATIVE, POSITIVE, PRESETS, Point2PoseConfig,
-                        Range, angular_error, build_model, mpjpe)
+                        Range, angular_error, build_model, mpjpe, to_device)
 
 FORMAT = "point2pose-v1"  # the checkpoint's "format" entry; sample.py refuses files without it
 
@@ -221,9 +225,10 @@ def make_dataset(spec, split, T, N, size="default", views=1, root="data_cache"):
 
 
 def get_batch(ds, idx, device):
-    """Stack dataset items idx into (B, T, N, 3) points, (B, T-1, J, 9) history, (B, J, 9) target."""
+    """Stack dataset items idx into (B, T, N, 3) points, (B, T-1, J, 9) history, (B, J, 9) target, on device
+    (to CUDA without waiting for the GPU: `to_device`)."""
     items = [ds[int(i)] for i in idx]
-    return {k: torch.stack([torch.as_tensor(it[k]) for it in items]).float().to(device)
+    return {k: to_device(torch.stack([torch.as_tensor(it[k]) for it in items]).float(), device)
             for k in ("points", "history", "target")}
 
 
@@ -442,24 +447,18 @@ def build_parser():
     return p
 
 
-def main(argv=None):
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if args.resume and args.overwrite:
-        parser.error("--resume continues the run in --out and --overwrite replaces it; give one of them")
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    device = resolve_device(args.device)
+def configure(parser, args):
+    """The run's config: OUT/last.pt's with --resume (flags given override it; the weights must still fit), else
+    the preset's with the flags over it. Returns cfg, run (preset, seed, data), ckpt (or None), model (or None)
+    and the flags given for config fields."""
     explicit = {f.name: getattr(args, f.name) for f in dataclasses.fields(Point2PoseConfig) if hasattr(args, f.name)}
-    last_path, best_path, log_path = (os.path.join(args.out, n) for n in ("last.pt", "best.pt", "log.jsonl"))
-
-    ckpt = None
+    ckpt, model = None, None
     if args.resume:
         try:
-            model, cfg, ckpt = load_checkpoint(last_path)
+            model, cfg, ckpt = load_checkpoint(os.path.join(args.out, "last.pt"))
         except CheckpointError as e:
             raise SystemExit(f"error: --resume: {e}")
-        if explicit:  # flags given with --resume override the checkpoint's config; the weights must still fit
+        if explicit:
             try:
                 cfg = dataclasses.replace(cfg, **explicit)
             except ValueError as e:
@@ -482,165 +481,283 @@ def main(argv=None):
         if getattr(args, k) is not None:
             run[k] = getattr(args, k)
         run.setdefault(k, default)
+    return cfg, run, ckpt, model, explicit
+
+
+def init_distributed(device, batch_size):
+    """(rank, world, device) from torchrun's environment. WORLD_SIZE > 1 starts torch.distributed: gloo on the
+    CPU, nccl on CUDA with LOCAL_RANK's GPU per process; batch_size is the global batch and must split evenly.
+    Without torchrun (WORLD_SIZE unset or 1) nothing starts: (0, 1, device)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world == 1:
+        return 0, 1, device
+    if batch_size % world:
+        raise SystemExit(f"error: --batch-size {batch_size} is the global batch; it must be divisible by the "
+                         f"{world} processes of torchrun")
+    if device == "cuda":
+        device = f"cuda:{int(os.environ['LOCAL_RANK'])}"
+        torch.cuda.set_device(device)
+    dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+    return dist.get_rank(), world, device
+
+
+def barrier(s):
+    if s.world > 1:
+        dist.barrier()
+
+
+def load_data(s, explicit, ckpt):
+    """The training windows and a fixed set of windows of the validation split (its own subjects; never the test
+    split, which only sample.py reads); the toy world is the same for every --seed. Under torchrun rank 0 reads
+    (and on first use builds) the data first, the others after it. Returns the config with the data's skeleton."""
+    t0, kw = time.time(), dict(size=s.run["data_size"], views=s.run["views"], root=s.args.data_root)
+    s.run["val_split"] = "val"
+    if s.rank > 0:
+        barrier(s)
+    try:  # a malformed npz, or sequences shorter than T: one line, nothing written
+        s.train_ds = make_dataset(s.run["dataset"], "train", s.cfg.T, s.cfg.N, **kw)
+        val_ds = make_dataset(s.run["dataset"], "val", s.cfg.T, s.cfg.N, **kw)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}")
+    if s.rank == 0:
+        barrier(s)
+    fixed = "the checkpoint's" if ckpt is not None else ", ".join(f"--{k}" for k in ("J", "parents") if k in explicit)
+    s.cfg = skeleton_from_data(s.cfg, (s.train_ds, val_ds), fixed)
+    val_idx = torch.linspace(0, len(val_ds) - 1, min(s.args.val_windows, len(val_ds))).round().long().unique()
+    s.val, s.n_val = get_batch(val_ds, val_idx, s.device), len(val_idx)
+    s.ref = baselines(s.val)
+    print(f"data: {len(s.train_ds)} training windows, {len(val_ds)} validation windows ({s.n_val} used), "
+          f"{time.time() - t0:.1f}s")
+
+
+def setup(s, ckpt, model):
+    """The schedule, the model (DDP-wrapped under torchrun), AdamW and the two random streams: torch's global one
+    (weights, dropout) and the generator `gen` of the loss's noise and level draws. Both are stored, so a resumed
+    run is exact; every process draws the same `gen` stream, the whole batch's noise (Point2Pose.loss's rows)."""
+    cfg, s.B = s.cfg, s.cfg.batch_size
+    s.steps_per_epoch = max(1, len(s.train_ds) // s.B)  # the last partial batch of an epoch is dropped
+    s.total_steps = max(1, int(round(cfg.epochs * s.steps_per_epoch)))
+    s.decay_step = int(s.total_steps * 2 / 3)  # "halving the learning rate after 20 [of 30] epochs"
+    if cfg.model == "movin":  # "We do not utilize learning rate scheduling when training MOVIN"
+        s.decay_step = s.total_steps
+    if ckpt is None:
+        torch.manual_seed(s.run["seed"])
+        model = build_model(cfg)
+    s.model = model.to(s.device)
+    s.optimizer = torch.optim.AdamW(s.model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    s.gen = torch.Generator(s.device).manual_seed(s.run["seed"])
+    s.step, s.metrics = 0, {"best_val_mpjpe": math.inf}
+    if ckpt is not None:
+        s.optimizer.load_state_dict(ckpt["optimizer"])
+        s.gen.set_state(ckpt["rng"]["generator"])
+        torch.set_rng_state(ckpt["rng"]["torch"])
+        if s.device.startswith("cuda") and "cuda" in ckpt["rng"]:
+            torch.cuda.set_rng_state(ckpt["rng"]["cuda"])
+        s.step, s.metrics = ckpt["step"], dict(ckpt["metrics"])
+        print(f"resumed {s.last_path} at step {s.step}")
+    s.ddp, s.rows = None, None
+    if s.world > 1:  # each process runs the model on its B / K rows; DDP averages the gradients
+        b = s.B // s.world
+        s.rows = slice(s.rank * b, (s.rank + 1) * b)
+        s.ddp = DistributedDataParallel(s.model, device_ids=[s.device] if s.device.startswith("cuda") else None,
+                                        static_graph=True)  # static: the ablations leave parts unused
+        print(f"torchrun: {s.world} processes ({dist.get_backend()}), each runs {b} rows of every batch of {s.B}")
+    n_params = sum(p.numel() for p in s.model.parameters())
+    schedule = f"halved at step {s.decay_step}" if s.decay_step < s.total_steps else "constant"
+    print(f"model: {model_name(cfg)}, {n_params / 1e6:.2f}M parameters; {s.total_steps} steps "
+          f"({cfg.epochs} epochs of {s.steps_per_epoch}), lr {cfg.lr:g} {schedule}")
+    print(f"baselines on the validation windows: repeat last frame {s.ref['repeat_last_mpjpe']:.1f} mm"
+          + (f", constant velocity {s.ref['const_vel_mpjpe']:.1f} mm" if "const_vel_mpjpe" in s.ref else ""))
+
+
+def open_log(s, resumed):
+    """log.jsonl: one line per progress / validation line; on resume, what came after the checkpoint is dropped.
+    A new run (--overwrite) removes the old run's checkpoints, so best.pt is never an older run's. Rank 0 only."""
+    s.log_file = None
+    if s.rank > 0:
+        return
+    old = read_log(s.log_path, s.step) if resumed else []
+    for path in (s.last_path, s.best_path) if not resumed else ():
+        if os.path.exists(path):
+            os.remove(path)
+    s.log_file = open(s.log_path, "w")
+    s.log_file.writelines(old)
+
+
+def log(s, rec):
+    if s.log_file is None:
+        return
+    try:
+        s.log_file.write(json.dumps(rec) + "\n")
+        s.log_file.flush()
+    except OSError as e:
+        raise SystemExit(f"error: could not write {s.log_path} ({e.strerror or e}); the checkpoints are kept")
+
+
+def checkpoint(s, path):
+    """The run's state as a plain dict, written atomically; rank 0 only (the others hold the same state)."""
+    if s.rank > 0:
+        return
+    try:
+        save_checkpoint(path, {
+            "format": FORMAT, "config": config_to_dict(s.cfg), "model": s.model.state_dict(),
+            "optimizer": s.optimizer.state_dict(), "step": s.step, "epoch": s.step // s.steps_per_epoch,
+            "metrics": s.metrics, "run": s.run,
+            "rng": {"torch": torch.get_rng_state(), "generator": s.gen.get_state(),
+                    **({"cuda": torch.cuda.get_rng_state()} if s.device.startswith("cuda") else {})}})
+    except CheckpointError as e:
+        raise SystemExit(f"error: {e}")
+
+
+def evaluate(s):
+    """Validation at s.step, then last.pt (and best.pt when it is the best so far). Under torchrun rank 0 does
+    both while the others wait at a barrier."""
+    if s.rank == 0:
+        t_val, ref = time.time(), s.ref
+        val_mpjpe, val_ang = validate(s.model, s.val, seed=s.run["seed"] + 1)
+        s.metrics.update(val_mpjpe=val_mpjpe, val_angular=val_ang, val_step=s.step, **ref)
+        better = val_mpjpe < s.metrics["best_val_mpjpe"]
+        if better:
+            s.metrics["best_val_mpjpe"], s.metrics["best_step"] = val_mpjpe, s.step
+        print(f"val step {s.step}: MPJPE {val_mpjpe:.1f} mm, angular error {val_ang:.2f} deg "
+              f"(repeat last {ref['repeat_last_mpjpe']:.1f} mm; gt history, {s.n_val} val windows, "
+              f"{time.time() - t_val:.1f}s){' *best' if better else ''}", flush=True)
+        log(s, {"step": s.step, "val_mpjpe": val_mpjpe, "val_angular": val_ang})
+        checkpoint(s, s.last_path)
+        if better:
+            checkpoint(s, s.best_path)
+    barrier(s)
+
+
+def read_loss(s, loss, interrupted):
+    """The step's loss as a float, under torchrun the global batch's mean (all_reduce), and whether to stop:
+    a Ctrl-C, in any process. A non-finite loss stops the run before anything more is written."""
+    if s.world == 1:
+        value, stop = loss.item(), bool(interrupted)
+    else:
+        x = torch.stack([loss.detach(), loss.detach().new_full((), float(bool(interrupted)))])
+        dist.all_reduce(x)  # sums: of the K row means, and of the K flags
+        value, stop = x[0].item() / s.world, x[1].item() > 0
+    if not math.isfinite(value):
+        kept = f"the last good checkpoint is {s.last_path}" if os.path.exists(s.last_path) else "no checkpoint was written yet"
+        raise SystemExit(f"error: non-finite loss ({value}) at step {s.step}; stopping, {kept}")
+    return value, stop
+
+
+def train_step(s, perm):
+    """One AdamW step on the batch at s.step of the epoch's order perm; returns the loss (a tensor, not read)."""
+    pos = s.step % s.steps_per_epoch
+    batch = get_batch(s.train_ds, perm[pos * s.B:(pos + 1) * s.B], s.device)
+    s.lr = s.cfg.lr * (0.5 if s.step >= s.decay_step else 1.0)
+    for group in s.optimizer.param_groups:
+        group["lr"] = s.lr
+    inputs = batch["points"], batch["history"], batch["target"]
+    if s.ddp is None:  # the data was checked for NaN / inf when it loaded
+        loss = s.model.loss(*inputs, generator=s.gen, check_finite=False)
+    else:
+        loss = s.ddp(*inputs, generator=s.gen, rows=s.rows, check_finite=False)
+    s.optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    s.optimizer.step()
+    s.step += 1
+    return loss
+
+
+def train_loop(s):
+    """Steps to total_steps, a progress line every --log-every steps, `evaluate` every --eval-every. Ctrl-C
+    finishes the step in flight, saves last.pt and exits; a second Ctrl-C quits at once (under torchrun, which
+    passes Ctrl-C on to each process, repeats are ignored: torchrun kills its processes 30 s later)."""
+    interrupted, args = [], s.args
+
+    def on_sigint(signum, frame):
+        if interrupted and s.world == 1:
+            raise KeyboardInterrupt
+        if not interrupted:
+            print("\ninterrupt: saving last.pt after this step (Ctrl-C again to quit without saving)", flush=True)
+        interrupted.append(True)
+
+    previous_handler = signal.signal(signal.SIGINT, on_sigint)
+    perm, start_step, t_start, t_log, step_log = None, s.step, time.time(), time.time(), s.step
+    s.model.train()
+    try:
+        while s.step < s.total_steps:
+            epoch, pos = divmod(s.step, s.steps_per_epoch)
+            if perm is None or pos == 0:  # the epoch's order depends on (seed, epoch) only
+                perm = torch.randperm(len(s.train_ds), generator=torch.Generator().manual_seed(s.run["seed"] * 1_000_003 + epoch))
+            loss = train_step(s, perm)
+            step, stop = s.step, False
+            logs, evals = step % args.log_every == 0 or step == s.total_steps, step % args.eval_every == 0 or step == s.total_steps
+            # reading a CUDA loss waits for the GPU: there it is read only where it is logged or saved (and a
+            # Ctrl-C is acted on there); on the CPU it is read every step, as the non-finite check wants
+            if s.device == "cpu" or logs or evals or step == args.stop_after:
+                s.metrics["loss"], stop = read_loss(s, loss, interrupted)
+            if logs:
+                now = time.time()
+                rate = (step - step_log) * s.B / max(now - t_log, 1e-9)
+                eta = (s.total_steps - step) * (now - t_start) / (step - start_step)
+                print(f"step {step}/{s.total_steps} | epoch {step / s.steps_per_epoch:.2f}/{s.cfg.epochs} | loss "
+                      f"{s.metrics['loss']:.6f} | lr {s.lr:.2g} | {rate:.1f} samples/s | ETA {fmt_time(eta)}", flush=True)
+                log(s, {"step": step, "epoch": step / s.steps_per_epoch, "loss": s.metrics["loss"], "lr": s.lr})
+                t_log, step_log = now, step
+            if evals:
+                evaluate(s)
+            if stop or step == args.stop_after:
+                checkpoint(s, s.last_path)
+                barrier(s)
+                print(f"stopped at step {step}/{s.total_steps}; saved {s.last_path} (continue with --resume --out {args.out})")
+                break
+        else:
+            print(f"done: {s.step} steps in {fmt_time(time.time() - t_start)}; best val MPJPE "
+                  f"{s.metrics['best_val_mpjpe']:.1f} mm at step {s.metrics.get('best_step')}; {s.best_path}")
+    finally:
+        signal.signal(signal.SIGINT, previous_handler)
+    return s.metrics
+
+
+def main(argv=None):
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.resume and args.overwrite:
+        parser.error("--resume continues the run in --out and --overwrite replaces it; give one of them")
+    if args.bench and int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        parser.error("--bench times one process; run it without torchrun")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if int(os.environ.get("RANK", "0")) > 0:  # under torchrun rank 0 alone prints (errors still reach stderr)
+        with open(os.devnull, "w") as quiet, contextlib.redirect_stdout(quiet):
+            return run_training(parser, args)
+    return run_training(parser, args)
+
+
+def run_training(parser, args):
+    """main after the flags: the config, then --dry-run, --bench, or setup and the training loop."""
+    device = resolve_device(args.device)
+    cfg, run, ckpt, model, explicit = configure(parser, args)
     print("config:\n" + format_config(cfg))
     print("run: " + ", ".join(f"{k}={v}" for k, v in run.items()) + f", device={device}, out={args.out}")
-
     if args.dry_run:
         return cfg
     if args.bench:
         return bench(cfg, device, args.bench_steps, args.peak_size)
-
-    # data: the training windows, and a fixed set of windows of the validation split (its own subjects; never the
-    # test split, which only sample.py reads). The toy world is the same for every --seed.
-    t0 = time.time()
-    check_out(args.out, args.resume, args.overwrite)
-    kw = dict(size=run["data_size"], views=run["views"], root=args.data_root)
-    run["val_split"] = "val"
-    try:  # a malformed npz, or sequences shorter than T: one line, nothing written
-        train_ds = make_dataset(run["dataset"], "train", cfg.T, cfg.N, **kw)
-        val_ds = make_dataset(run["dataset"], "val", cfg.T, cfg.N, **kw)
-    except ValueError as e:
-        raise SystemExit(f"error: {e}")
-    fixed = "the checkpoint's" if ckpt is not None else ", ".join(f"--{k}" for k in ("J", "parents") if k in explicit)
-    cfg = skeleton_from_data(cfg, (train_ds, val_ds), fixed)
-    n_val = min(args.val_windows, len(val_ds))
-    val_idx = torch.linspace(0, len(val_ds) - 1, n_val).round().long().unique()
-    val = get_batch(val_ds, val_idx, device)
-    ref = baselines(val)
-    print(f"data: {len(train_ds)} training windows, {len(val_ds)} validation windows ({len(val_idx)} used), "
-          f"{time.time() - t0:.1f}s")
-
-    B = cfg.batch_size
-    steps_per_epoch = max(1, len(train_ds) // B)  # the last partial batch of an epoch is dropped
-    total_steps = max(1, int(round(cfg.epochs * steps_per_epoch)))
-    if getattr(cfg, "max_steps", None):
-        total_steps = min(total_steps, cfg.max_steps)
-    decay_step = int(total_steps * 2 / 3)  # "halving the learning rate after 20 [of 30] epochs"
-    if cfg.model == "movin":  # "We do not utilize learning rate scheduling when training MOVIN"
-        decay_step = total_steps
-
-    # model, optimizer, and the two random streams: torch's global one (weights, dropout) and the
-    # generator of the loss's noise and i draws; both are stored so a resumed run is exact
-    if ckpt is None:
-        torch.manual_seed(run["seed"])
-        model = build_model(cfg)
-    model = model.to(device)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    gen = torch.Generator(device).manual_seed(run["seed"])
-    step, metrics = 0, {"best_val_mpjpe": math.inf}
-    if ckpt is not None:
-        optimizer.load_state_dict(ckpt["optimizer"])
-        gen.set_state(ckpt["rng"]["generator"])
-        torch.set_rng_state(ckpt["rng"]["torch"])
-        if device == "cuda" and "cuda" in ckpt["rng"]:
-            torch.cuda.set_rng_state(ckpt["rng"]["cuda"])
-        step, metrics = ckpt["step"], dict(ckpt["metrics"])
-        print(f"resumed {last_path} at step {step}")
-    n_params = sum(p.numel() for p in model.parameters())
-    schedule = f"halved at step {decay_step}" if decay_step < total_steps else "constant"
-    print(f"model: {model_name(cfg)}, {n_params / 1e6:.2f}M parameters; {total_steps} steps "
-          f"({cfg.epochs} epochs of {steps_per_epoch}), lr {cfg.lr:g} {schedule}")
-    print(f"baselines on the validation windows: repeat last frame {ref['repeat_last_mpjpe']:.1f} mm"
-          + (f", constant velocity {ref['const_vel_mpjpe']:.1f} mm" if "const_vel_mpjpe" in ref else ""))
-
-    # log.jsonl: one line per progress / validation line; on resume, drop what came after the checkpoint.
-    # A new run (--overwrite) removes the old run's checkpoints, so best.pt is never an older run's.
-    old = read_log(log_path, step) if ckpt is not None else []
-    for path in (last_path, best_path) if ckpt is None else ():
-        if os.path.exists(path):
-            os.remove(path)
-    log_file = open(log_path, "w")
-    log_file.writelines(old)
-
-    def log(rec):
-        try:
-            log_file.write(json.dumps(rec) + "\n")
-            log_file.flush()
-        except OSError as e:
-            raise SystemExit(f"error: could not write {log_path} ({e.strerror or e}); the checkpoints are kept")
-
-    def checkpoint(path):
-        try:
-            save_checkpoint(path, {
-                "format": FORMAT, "config": config_to_dict(cfg), "model": model.state_dict(),
-                "optimizer": optimizer.state_dict(), "step": step, "epoch": step // steps_per_epoch,
-                "metrics": metrics, "run": run,
-                "rng": {"torch": torch.get_rng_state(), "generator": gen.get_state(),
-                        **({"cuda": torch.cuda.get_rng_state()} if device == "cuda" else {})}})
-        except CheckpointError as e:
-            raise SystemExit(f"error: {e}")
-
-    # Ctrl-C: finish the step in flight, save last.pt, exit; a second Ctrl-C quits at once
-    interrupted = []
-
-    def on_sigint(signum, frame):
-        if interrupted:
-            raise KeyboardInterrupt
-        interrupted.append(True)
-        print("\ninterrupt: saving last.pt after this step (Ctrl-C again to quit without saving)", flush=True)
-
-    previous_handler = signal.signal(signal.SIGINT, on_sigint)
-    perm, start_step, t_start, t_log, step_log = None, step, time.time(), time.time(), step
-    model.train()
+    rank, world, device = init_distributed(device, cfg.batch_size)
+    s = types.SimpleNamespace(args=args, cfg=cfg, run=run, device=device, rank=rank, world=world,
+                              **{f"{n}_path": os.path.join(args.out, f"{n}.{e}")
+                                 for n, e in (("last", "pt"), ("best", "pt"), ("log", "jsonl"))})
     try:
-        while step < total_steps:
-            epoch, pos = divmod(step, steps_per_epoch)
-            if perm is None or pos == 0:  # the epoch's order depends on (seed, epoch) only
-                g_epoch = torch.Generator().manual_seed(run["seed"] * 1_000_003 + epoch)
-                perm = torch.randperm(len(train_ds), generator=g_epoch)
-            batch = get_batch(train_ds, perm[pos * B:(pos + 1) * B], device)
-            lr = cfg.lr * (0.5 if step >= decay_step else 1.0)
-            for group in optimizer.param_groups:
-                group["lr"] = lr
-
-            loss = model.loss(batch["points"], batch["history"], batch["target"], generator=gen)
-            if not torch.isfinite(loss):
-                kept = f"the last good checkpoint is {last_path}" if os.path.exists(last_path) else "no checkpoint was written yet"
-                raise SystemExit(f"error: non-finite loss ({loss.item()}) at step {step + 1}; stopping, {kept}")
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            step += 1
-            metrics["loss"] = loss.item()
-
-            if step % args.log_every == 0 or step == total_steps:
-                now = time.time()
-                rate = (step - step_log) * B / max(now - t_log, 1e-9)
-                eta = (total_steps - step) * (now - t_start) / (step - start_step)
-                print(f"step {step}/{total_steps} | epoch {step / steps_per_epoch:.2f}/{cfg.epochs} | loss {metrics['loss']:.6f} "
-                      f"| lr {lr:.2g} | {rate:.1f} samples/s | ETA {fmt_time(eta)}", flush=True)
-                log({"step": step, "epoch": step / steps_per_epoch, "loss": metrics["loss"], "lr": lr})
-                t_log, step_log = now, step
-
-            if step % args.eval_every == 0 or step == total_steps:
-                t_val = time.time()
-                val_mpjpe, val_ang = validate(model, val, seed=run["seed"] + 1)
-                metrics.update(val_mpjpe=val_mpjpe, val_angular=val_ang, val_step=step, **ref)
-                better = val_mpjpe < metrics["best_val_mpjpe"]
-                if better:
-                    metrics["best_val_mpjpe"], metrics["best_step"] = val_mpjpe, step
-                print(f"val step {step}: MPJPE {val_mpjpe:.1f} mm, angular error {val_ang:.2f} deg "
-                      f"(repeat last {ref['repeat_last_mpjpe']:.1f} mm; gt history, {len(val_idx)} val windows, "
-                      f"{time.time() - t_val:.1f}s){' *best' if better else ''}", flush=True)
-                log({"step": step, "val_mpjpe": val_mpjpe, "val_angular": val_ang})
-                checkpoint(last_path)
-                if better:
-                    checkpoint(best_path)
-
-            if interrupted or step == args.stop_after:
-                checkpoint(last_path)
-                print(f"stopped at step {step}/{total_steps}; saved {last_path} (continue with --resume --out {args.out})")
-                break
-        else:
-            print(f"done: {step} steps in {fmt_time(time.time() - t_start)}; best val MPJPE "
-                  f"{metrics['best_val_mpjpe']:.1f} mm at step {metrics.get('best_step')}; {best_path}")
+        if rank == 0:
+            check_out(args.out, args.resume, args.overwrite)
+        load_data(s, explicit, ckpt)
+        setup(s, ckpt, model)
+        open_log(s, resumed=ckpt is not None)
+        return train_loop(s)
     finally:
-        signal.signal(signal.SIGINT, previous_handler)
-        try:
-            log_file.close()
-        except OSError:  # the write that failed was reported already
-            pass
-    return metrics
+        if getattr(s, "log_file", None) is not None:
+            try:
+                s.log_file.close()
+            except OSError:  # the write that failed was reported already
+                pass
+        if world > 1:
+            dist.destroy_process_group()
 
 
 if __name__ == "__main__":
