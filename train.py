@@ -312,7 +312,7 @@ def bench(cfg, device, steps, peak_size=2048):
     points, history, target = random_batch(cfg, B, device, g)
 
     def one_step():
-        loss = model.loss(points, history, target, generator=g)
+        loss = model.loss(points, history, target, generator=g, check_finite=False)  # as train.py steps
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -323,6 +323,8 @@ def bench(cfg, device, steps, peak_size=2048):
     for _ in range(2):  # warm-up
         one_step()
     _sync(device)
+    if str(device).startswith("cuda"):
+        torch.cuda.reset_peak_memory_stats()
     times = []
     for k in range(steps):
         t0 = time.perf_counter()
@@ -332,13 +334,18 @@ def bench(cfg, device, steps, peak_size=2048):
         print(f"\r  step {k + 1}/{steps}: {times[-1] * 1e3:.1f} ms", end="", flush=True)
     print()
     dt = sorted(times)[len(times) // 2]  # median
+    mem = torch.cuda.max_memory_allocated() / 1e9 if str(device).startswith("cuda") else None
     peak = matmul_peak(device, peak_size)
     achieved = flops / dt / 1e9
     print(f"bench: {dt * 1e3:.1f} ms/step (median of {steps}), {B / dt:.1f} samples/s, "
           f"{flops / 1e9:.3f} GFLOP/step (forward+backward, FlopCounterMode), {achieved:.2f} GFLOP/s achieved "
           f"vs {peak:.1f} GFLOP/s float32 matmul peak ({peak_size}^3) = {achieved / peak:.1%} of peak")
-    return {"ms_per_step": dt * 1e3, "samples_per_s": B / dt, "gflop_per_step": flops / 1e9,
-            "gflops": achieved, "peak_gflops": peak}
+    out = {"ms_per_step": dt * 1e3, "samples_per_s": B / dt, "gflop_per_step": flops / 1e9,
+           "gflops": achieved, "peak_gflops": peak}
+    if mem is not None:  # beside the paper's yardstick (sec:supp_computation)
+        out["peak_gpu_gb"] = mem
+        print(f"bench: peak GPU memory of the timed steps {mem:.2f} GB (torch.cuda.max_memory_allocated)")
+    return out
 
 
 # -----------------------------------------------------------------------------
@@ -683,10 +690,11 @@ def train_loop(s):
         while s.step < s.total_steps:
             epoch, pos = divmod(s.step, s.steps_per_epoch)
             if perm is None or pos == 0:  # the epoch's order depends on (seed, epoch) only
-                perm = torch.randperm(len(s.train_ds), generator=torch.Generator().manual_seed(s.run["seed"] * 1_000_003 + epoch))
+                g_epoch = torch.Generator().manual_seed(s.run["seed"] * 1_000_003 + epoch)
+                perm = torch.randperm(len(s.train_ds), generator=g_epoch)
             loss = train_step(s, perm)
-            step, stop = s.step, False
-            logs, evals = step % args.log_every == 0 or step == s.total_steps, step % args.eval_every == 0 or step == s.total_steps
+            step, stop, end = s.step, False, s.step == s.total_steps
+            logs, evals = step % args.log_every == 0 or end, step % args.eval_every == 0 or end
             # reading a CUDA loss waits for the GPU: there it is read only where it is logged or saved (and a
             # Ctrl-C is acted on there); on the CPU it is read every step, as the non-finite check wants
             if s.device == "cpu" or logs or evals or step == args.stop_after:
