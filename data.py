@@ -1276,18 +1276,69 @@ def save_prediction_png(path, frames, parents):
 
 def save_sequence_gif(path, points_seq, pred_seq, gt_seq, parents, fps=10):
     """A GIF (Pillow) of a sequence: per frame the cloud, the prediction and (if given) the ground truth."""
+    save_side_by_side_gif(path, points_seq, {"": pred_seq}, gt_seq, parents, fps)
+
+
+def save_side_by_side_gif(path, points_seq, preds, gt_seq, parents, fps=10):
+    """A GIF of one sequence with a panel per model: preds maps a name to its (F, J, 3) predictions, drawn over
+    the same cloud and (if given) the same ground truth, so the models are compared frame by frame."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.animation import FuncAnimation, PillowWriter
-    fig = plt.figure(figsize=(4, 4))
-    ax = fig.add_subplot(projection="3d")
+    fig = plt.figure(figsize=(4 * len(preds), 4))
+    axes = [fig.add_subplot(1, len(preds), k + 1, projection="3d") for k in range(len(preds))]
 
     def draw(f):
-        ax.clear()
-        _draw_frame(ax, points_seq[f], pred_seq[f], None if gt_seq is None else gt_seq[f], parents, f"frame {f}")
+        for ax, (name, pred) in zip(axes, preds.items()):
+            ax.clear()
+            _draw_frame(ax, points_seq[f], pred[f], None if gt_seq is None else gt_seq[f], parents,
+                        f"{name}, frame {f}" if name else f"frame {f}")
 
     FuncAnimation(fig, draw, frames=len(points_seq)).save(path, writer=PillowWriter(fps=fps))
+    plt.close(fig)
+
+
+def save_drift_png(path, curves, title):
+    """Rollout error against frame index: curves maps a name to (t (F,), mean (F,), q25 (F,), q75 (F,)) in mm;
+    each is a line with its interquartile band over the test sequences."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, (t, mean, lo, hi) in curves.items():
+        line, = ax.plot(t, mean, label=name, lw=1.5)
+        ax.fill_between(t, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
+    ax.set_xlabel("frame index")
+    ax.set_ylabel("MPJPE (mm)")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def save_table_bars(path, title, panels):
+    """One bar chart of a table: panels maps a protocol's title to rows (label, mean, lo, hi, ours); a bar per
+    row with its seed range as the error bar, the Ours row in another colour."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    n = max(len(rows) for rows in panels.values())
+    fig, axes = plt.subplots(1, len(panels), figsize=(6.5 * len(panels), 0.45 * n + 1.5), squeeze=False)
+    for ax, (sub, rows) in zip(axes[0], panels.items()):
+        y = np.arange(len(rows))[::-1]  # the first row on top, as in the printed table
+        mean = np.array([r[1] for r in rows])
+        err = np.array([[r[1] - r[2] for r in rows], [r[3] - r[1] for r in rows]])
+        ax.barh(y, mean, xerr=err, capsize=3, color=["tab:orange" if r[4] else "tab:blue" for r in rows])
+        ax.set_yticks(y, [r[0] for r in rows], fontsize=8)
+        ax.set_xlabel("MPJPE (mm), mean and range over seeds")
+        ax.set_title(sub, fontsize=9)
+        ax.grid(axis="x", alpha=0.3)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
     plt.close(fig)
 
 

@@ -12,21 +12,33 @@ generalisation protocols: seen vs unseen action families, and fixed sensor 0 vs 
     python sample.py --ckpt out/best.pt --noise 0.01                     # noisy clouds (tab:cmp_noisy)
     python sample.py --ckpt out/best.pt --tables                         # all one-checkpoint tables
     python sample.py --ckpt out/best.pt --tables --baseline-ckpt runs/movin/best.pt   # with MOVIN's rows
-    python sample.py --table ablation --tables-from runs/abl_*/best.pt   # tab:ablation from several checkpoints
+    python sample.py --table ablation --train --seeds 0 1 --jobs 2       # tab:ablation: trains, resumes, evaluates
+    python sample.py --table all --plot-tables assets/                   # every table from the runs so far, as bars
+    python sample.py --table ablation --tables-from runs/abl_*/best.pt   # tab:ablation from given checkpoints
     python sample.py --ckpt out/best.pt --plot pred.png --gif seq.gif --json metrics.json
+    python sample.py --ckpt out/best.pt --baseline-ckpt runs/movin/best.pt --gif seq.gif --plot-drift drift.png
     python sample.py --bench [--ckpt out/best.pt]                        # streaming fps, DM and OT-CFM
 
 --history ar runs every test sequence autoregressively from its first T-1 ground-truth poses (or from
 N(0, I) noise with --init noise); the baselines run from the same initial frames, and the drift line
 compares each sequence's mean error over its last 30 predicted frames with its first 30.
+--table K runs a multi-checkpoint table (TABLES: ablation, supp_ablation, t, sparse, additions) from one run
+per row and seed in --runs-dir, made by `python train.py` subprocesses with --train; the numbers of each run
+and protocol are cached beside its checkpoint, so the same command continues where it stopped.
 The checkpoint is read with torch.load(weights_only=True); --ckpt is required except with --bench
-(an untrained default model, timing only) and --tables-from.
+(an untrained default model, timing only) and --table.
 """
 
 import argparse
+import dataclasses
+import hashlib
 import json
 import math
 import os
+import re
+import shlex
+import signal
+import subprocess
 import sys
 import time
 
@@ -35,7 +47,8 @@ import torch
 import data
 from point2pose import PRESETS, Point2Pose, Point2PoseConfig, Point2PoseTracker, angular_error, mpjpe
 from point2pose import NONNEGATIVE, POSITIVE, Range
-from train import ArgumentParser, CheckpointError, load_checkpoint, make_dataset, number, probe_dir, resolve_device
+from train import RUN_FILES, ArgumentParser, CheckpointError, config_to_dict, fmt_time, load_checkpoint, make_dataset, number
+from train import build_parser as build_train_parser, probe_dir, resolve_config, resolve_device
 
 NAMES = {"dm": "Point2Pose_DM", "cfm": "Point2Pose_OT-CFM", "movin": "MOVIN"}
 
@@ -52,6 +65,7 @@ ABLATIONS = (("no_global", "(a) w/o global feature"), ("no_local", "(b) w/o loca
              ("no_pose_point", "(e) w/o pose-point feature encoder"), ("heading_frame", "Ours w/o heading frame"),
              ("joint_denoiser", "(f) w/o factorized denoiser"),
              ("pc_last_frame_only", "only T=1 for PC encoder"), ("regression", "regression (no generative process)"))
+ABLATION_KINDS = ("sparse", "t", "ablation", "supp_ablation")  # the tables --tables-from can print
 SPARSE_T1 = {256: 3, 128: 2, 64: 3}  # tab:cmp_sparse's inference window T1 for each N (T = 4 -> T1); others: 3
 
 
@@ -229,10 +243,11 @@ def summarize(res, seqs, history):
         out["per_action"][a] = {m: metrics(res[m][mask], gt[mask]) for m in ("pred", "repeat_last", "const_vel")}
     if history == "ar":  # the mean over the first 30 and the last 30 predicted frames of each sequence
         first, last = [], []
+        e = frame_errors(res["pred"], gt)
         for i in seq.unique().tolist():
             m = seq == i  # frames of a sequence are stored in time order
-            first.append(mpjpe(res["pred"][m][:30, :, :3], gt[m][:30, :, :3]))
-            last.append(mpjpe(res["pred"][m][-30:, :, :3], gt[m][-30:, :, :3]))
+            first.append(float(e[m][:30].mean()))
+            last.append(float(e[m][-30:].mean()))
         ratios = [b / max(a, 1e-9) for a, b in zip(first, last)]
         out["drift"] = {"first30_mpjpe": sum(first) / len(first), "last30_mpjpe": sum(last) / len(last),
                         "ratio": sum(last) / max(sum(first), 1e-9), "worst_sequence_ratio": max(ratios),
@@ -388,17 +403,28 @@ def one_checkpoint_tables(ev, baseline=None):
     return {k: [{"label": lab, "mpjpe": v[0], "angular": v[1]} for lab, v in rows] for k, rows in tables.items()}
 
 
+TITLES = {"ablation": "tab:ablation (GT poses as previous frames)", "supp_ablation": "tab:supp_ablation (own predictions)",
+          "sparse": "tab:cmp_sparse ({name}, trained and tested with N points, own predictions, the paper's T1 per N)",
+          "t": "tab:cmp_t ({name}, trained with window T, own predictions)",
+          "additions": "the cpu preset's additions to the paper's model, switched on one at a time ({name})"}
+
+
+def table_T1(kind, cfg, args):
+    """The inference window of a table's own-prediction rows: --infer-frames, else min(T, 3) ("T=4 -> T=3"),
+    except tab:cmp_sparse's, which take the paper's T1 for their N (SPARSE_T1: "T=4 -> T=2" at N = 128)."""
+    return min(cfg.T, args.infer_frames or (SPARSE_T1.get(cfg.N, 3) if kind == "sparse" else 3))
+
+
 def multi_checkpoint_table(kind, paths, args, device):
-    """tab:cmp_sparse, tab:cmp_t, tab:ablation, tab:supp_ablation: one row per checkpoint. Own-prediction rows
-    run at the window T1 = --infer-frames, else min(T, 3) ("T=4 -> T=3"), except tab:cmp_sparse's, which
-    take the paper's T1 for their N (SPARSE_T1: "T=4 -> T=2" at N = 128)."""
+    """tab:cmp_sparse, tab:cmp_t, tab:ablation, tab:supp_ablation: one row per checkpoint given (--tables-from);
+    own-prediction rows run at table_T1."""
     rows, name = [], None
     for path in paths:
         model, cfg, ckpt = _load(path, device)
         check_method(args, cfg, path)
         ev = Evaluator(model, cfg, ckpt.get("run", {}), args, device)
         name = NAMES[ev.method]
-        T1 = args.infer_frames or min(cfg.T, SPARSE_T1.get(cfg.N, 3) if kind == "sparse" else 3)
+        T1 = table_T1(kind, cfg, args)
         if kind == "ablation":  # the "Ours" row of tab:ablation is tab:cmp_baselines' GT-history number
             base = Point2PoseConfig(**PRESETS[ckpt.get("run", {}).get("preset", "cpu")])   # "Ours" of its preset
             on = [lab for flag, lab in ABLATIONS if getattr(cfg, flag) != getattr(base, flag)]
@@ -411,11 +437,301 @@ def multi_checkpoint_table(kind, paths, args, device):
         else:  # "t"
             rows.append((f"  T={cfg.T} -> T={T1}", ev.row(history="ar", T1=T1)))
         print(f"  {path}: {rows[-1][0].strip()} -> MPJPE {rows[-1][1][0]:.2f} mm", file=sys.stderr)
-    titles = {"ablation": "tab:ablation (GT poses as previous frames)", "supp_ablation": "tab:supp_ablation (own predictions)",
-              "sparse": f"tab:cmp_sparse ({name}, trained and tested with N points, own predictions, the paper's T1 per N)",
-              "t": f"tab:cmp_t ({name}, trained with window T, own predictions)"}
-    print_table(titles[kind] + ", toy MVPose3D", ["MPJPE", "Ang. Err"], rows)
+    print_table(TITLES[kind].format(name=name) + ", toy MVPose3D", ["MPJPE", "Ang. Err"], rows)
     return [{"label": lab.strip(), "checkpoint": p, "mpjpe": v[0], "angular": v[1]} for (lab, v), p in zip(rows, paths)]
+
+
+# -----------------------------------------------------------------------------
+# --table K [--train]: a whole multi-checkpoint table, a run directory per row and seed, resumable
+
+_PAPER9 = ["--preset", "paper", "--epochs", "9"]  # the paper's model at the cpu preset's budget
+ADDITIONS = (["--lr", "3e-4"], ["--rotation-residual", "false"], ["--train-i-closed", "false"],
+             ["--heading-frame", "true", "--heading-jitter", "0.3"], ["--history-turn-p", "0.2"],
+             ["--history-jitter", "0.01"], ["--history-noise-p", "0.1"])  # all of them: the cpu preset
+_AB = dict(ABLATIONS)
+# Each table: its protocols ("gt": GT history, T1 = T; "ar": own predictions, T1 = table_T1) and its rows,
+# (label, train.py flags) on train.py's cpu preset, so [] is Ours. A label's {name}, {T}, {T1} and {N} are the
+# row's process, window, inference window and points.
+TABLES = {
+    "ablation": (("gt",), [("{name} (Ours)", [])] + [(_AB[f], ["--" + f.replace("_", "-")]) for f in (
+        "no_global", "no_local", "no_temporal_attn", "no_spatial_attn", "no_pose_point", "joint_denoiser")]
+        + [(_AB["heading_frame"], ["--heading-frame", "false"])]),
+    "supp_ablation": (("ar",), [("{name} (T={T} -> T={T1})", []),
+                                ("{name} (only T=1 for PC encoder, T={T} -> T={T1})", ["--pc-last-frame-only"])]),
+    "t": (("ar",), [("T={T} -> T={T1}", ["--T", "2"]), ("T={T} -> T={T1}", ["--T", "3"]),
+                    ("T={T} -> T={T1} (Ours)", []), ("T={T} -> T={T1}", ["--T", "8"])]),
+    "sparse": (("ar",), [("T={T} -> T={T1}, N={N} (Ours)", []), ("T={T} -> T={T1}, N={N}", ["--N", "128"]),
+                         ("T={T} -> T={T1}, N={N}", ["--N", "64"])]),
+    "additions": (("gt", "ar"), [("the paper's model, 9 epochs", _PAPER9)] + [
+        ("+ " + " ".join(a) + (" = the cpu preset (Ours)" if k == len(ADDITIONS) - 1 else ""),
+         _PAPER9 + sum(ADDITIONS[:k + 1], [])) for k, a in enumerate(ADDITIONS)]),
+}
+PROTOCOLS = {"gt": "GT poses as previous frames", "ar": "own predictions as previous frames"}
+SET_BY_TABLE = ("--out", "--seed", "--resume", "--overwrite", "--dry-run", "--bench", "--stop-after", "--data-root",
+                "--threads", "--device")
+TRAIN_PY = os.path.join(os.path.dirname(os.path.abspath(__file__)), "train.py")
+
+
+def _slug_value(v):
+    return ",".join(map(str, v)) if isinstance(v, tuple) else str(v).lower() if isinstance(v, bool) else f"{v:g}" \
+        if isinstance(v, float) else str(v)
+
+
+def config_slug(cfg, run):
+    """A run directory's name, from the resolved config (so rows that resolve alike share one run): the fields
+    that differ from the cpu preset, or 'preset-paper' and those that differ from the paper's model where that
+    is shorter, each as NAME-VALUE (NAME alone for a switch turned on), then the data options that differ from
+    train.py's defaults, joined by '_'; 'ours' when nothing differs. E.g. T-2, no-global, history-noise-p-0,
+    preset-paper_epochs-9."""
+    def diff(base):
+        return [f.name.replace("_", "-") + ("" if v is True else "-" + _slug_value(v)) for f in dataclasses.fields(cfg)
+                if (v := getattr(cfg, f.name)) != getattr(base, f.name)]
+    cpu, paper = diff(Point2PoseConfig(**PRESETS["cpu"])), diff(Point2PoseConfig())
+    parts = cpu if len(cpu) <= len(paper) + 1 else ["preset-paper"] + paper
+    parts += [f"{k.replace('_', '-')}-{v}" for k, v in run.items() if v != {"dataset": "toy", "data_size": "default",
+                                                                           "views": 1}[k]]
+    return "_".join(re.sub(r"[^A-Za-z0-9.,+=-]", "+", p) for p in parts) or "ours"  # one path component
+
+
+def resolve_row(flags):
+    """(config, data options) of a new `train.py FLAGS` run, as its --dry-run resolves them; bad flags are
+    train.py's one-line error."""
+    given = [f for f in flags if f.split("=")[0] in SET_BY_TABLE]
+    if given:
+        die(f"--train-flags: {given[0]} is set by the table (its run directory, seed and resources)")
+    a = build_train_parser().parse_args(flags)
+    try:
+        cfg = resolve_config(a)
+    except ValueError as e:
+        die(f"train.py {' '.join(flags)}: {e}")
+    return cfg, {"dataset": a.dataset or "toy", "data_size": a.data_size or "default", "views": a.views or 1}
+
+
+def table_rows(kind, args):
+    """The rows of table `kind` as dicts (label, flags, cfg, slug), and the slug of Ours."""
+    extra = shlex.split(args.train_flags or "")
+    rows = []
+    for label, flags in TABLES[kind][1]:
+        cfg, run = resolve_row(flags + extra)
+        rows.append({"label": label, "flags": flags + extra, "cfg": cfg, "slug": config_slug(cfg, run)})
+    return rows, config_slug(*resolve_row(extra))
+
+
+def _log_done(path):
+    """Whether train.py's log.jsonl ends with its "done" record."""
+    with open(path) as f:
+        lines = [ln for ln in f.read().splitlines() if ln.strip()]
+    try:
+        return bool(lines) and json.loads(lines[-1]).get("done") is True
+    except (ValueError, AttributeError):  # a torn last line: the run stopped while writing
+        return False
+
+
+def run_state(d):
+    """'done': best.pt, with a log.jsonl whose last record says so, or with none (a checkpoint put there by hand);
+    'partial': last.pt of a run that has not finished (train.py --resume continues it); else 'missing'."""
+    has = {n: os.path.exists(os.path.join(d, n)) for n in RUN_FILES}
+    done = not has["log.jsonl"] or _log_done(os.path.join(d, "log.jsonl"))
+    if has["best.pt"] and done:
+        return "done"
+    return "partial" if has["last.pt"] and not done else "missing"
+
+
+def train_argv(row, d, seed, state, args):
+    """train.py's arguments that make run directory d (state 'missing') or finish it ('partial')."""
+    common = ["--out", d] + (["--data-root", args.data_root] if args.data_root != "data_cache" else [])
+    threads = args.threads or (1 if args.jobs > 1 else 0)  # two runs side by side share the cores
+    common += (["--threads", str(threads)] if threads else []) + (["--device", args.device] if args.device != "auto" else [])
+    if state == "partial":
+        return ["--resume"] + common
+    stale = any(os.path.exists(os.path.join(d, n)) for n in RUN_FILES)  # a run that died before its first checkpoint
+    return row["flags"] + ["--seed", str(seed)] + common + (["--overwrite"] if stale else [])
+
+
+def _launch(argv, log_path):
+    """Start `python train.py ARGV`, its output appended to log_path, in its own session: a Ctrl-C reaches this
+    process only, which passes one SIGINT on (a second one makes train.py quit without saving)."""
+    with open(log_path, "a") as f:
+        return subprocess.Popen([sys.executable, TRAIN_PY, *argv], stdout=f, stderr=subprocess.STDOUT,
+                                start_new_session=True)
+
+
+def train_runs(todo, jobs):
+    """Run each (run directory, train.py argv) of todo, `jobs` at a time; returns the directories that failed."""
+    pending, running, failed = list(todo), [], []
+    try:
+        while pending or running:
+            while pending and len(running) < jobs:
+                d, argv = pending.pop(0)
+                os.makedirs(d, exist_ok=True)
+                print(f"train: python train.py {shlex.join(argv)}  (output: {d}/train.out)", flush=True)
+                running.append((d, _launch(argv, os.path.join(d, "train.out")), time.time()))
+            ended = [r for r in running if r[1].poll() is not None]
+            if not ended:
+                time.sleep(1.0)
+            for d, p, t0 in ended:
+                running.remove((d, p, t0))
+                print(f"train: {d} " + (f"done in {fmt_time(time.time() - t0)}" if p.returncode == 0 else
+                                        f"failed (exit {p.returncode}), see {d}/train.out"), flush=True)
+                if p.returncode:
+                    failed.append(d)
+    except KeyboardInterrupt:
+        for _, p, _ in running:
+            p.send_signal(signal.SIGINT)
+        for _, p, _ in running:
+            p.wait()
+        print("\ninterrupted: the running trainings saved last.pt; the same command resumes them", file=sys.stderr)
+        raise SystemExit(130)
+    return failed
+
+
+def cached_eval(d, row_cfg, history, T1, args, device):
+    """The summary of d/best.pt under one protocol: read from d/eval_<history>-T<T1>_<hash of the options>.json
+    when that was written for this file (mtime and size) and these options, else evaluated and written there."""
+    path = os.path.join(d, "best.pt")
+    opts = {"history": history, "T1": T1, "steps": args.steps, "seed": args.seed, "max_seqs": args.max_seqs,
+            "dataset": args.dataset, "data_size": args.data_size}
+    digest = hashlib.sha1(json.dumps(opts, sort_keys=True).encode()).hexdigest()[:8]
+    cache = os.path.join(d, f"eval_{history}-T{T1}_{digest}.json")
+    st = os.stat(path)
+    key = {**opts, "checkpoint_mtime_ns": st.st_mtime_ns, "checkpoint_bytes": st.st_size}
+    try:
+        with open(cache) as f:
+            c = json.load(f)
+        if c.get("key") == key:
+            return c["summary"]
+    except (OSError, ValueError):  # none yet, or torn: evaluate
+        pass
+    model, cfg, ckpt = _load(path, device)
+    check_method(args, cfg, path)
+    other = [k for k, v in config_to_dict(cfg).items() if config_to_dict(row_cfg)[k] != v]
+    if other:
+        print(f"warning: {path} was trained with another config than its row ({', '.join(other)} differ)", file=sys.stderr)
+    summary = Evaluator(model, cfg, ckpt.get("run", {}), args, device)(history, T1=min(T1, cfg.T))[0]
+    print(f"  {path}: {history} history, T={cfg.T} -> T={min(T1, cfg.T)}: MPJPE "
+          f"{summary['overall']['pred']['mpjpe']:.2f} mm", file=sys.stderr)
+    with open(cache + ".tmp", "w") as f:
+        json.dump({"key": key, "summary": summary}, f)
+    os.replace(cache + ".tmp", cache)
+    return summary
+
+
+def seed_stats(values):
+    """Mean, range and count of one row's numbers over its seeds; None for no seeds."""
+    return {"mean": sum(values) / len(values), "lo": min(values), "hi": max(values), "n": len(values)} if values else None
+
+
+def versus(row, ours):
+    """'tie' where the two seed ranges overlap, else 'better' (a lower MPJPE) or 'worse'; '' without numbers."""
+    if row is None or ours is None:
+        return ""
+    if row["lo"] <= ours["hi"] and ours["lo"] <= row["hi"]:
+        return "tie"
+    return "better" if row["mean"] < ours["mean"] else "worse"
+
+
+def table_plan(kinds, args):
+    """Every (table, row, seed) of the tables asked for, with its run directory and state."""
+    plan = []
+    for kind in kinds:
+        rows, ours = table_rows(kind, args)
+        for row in rows:
+            for seed in args.seeds:
+                d = os.path.join(args.runs_dir, f"{row['slug']}_s{seed}")
+                plan.append({"kind": kind, "row": row, "seed": seed, "dir": d, "state": run_state(d), "ours": ours})
+    return plan
+
+
+def run_table(kind, plan, args, device):
+    """One table from the finished runs of the plan: per protocol and row the mean and range over seeds of
+    MPJPE and angular error, the seeds counted, and the comparison with Ours; printed, and returned for --json."""
+    protocols, out = TABLES[kind][0], {}
+    entries = [p for p in plan if p["kind"] == kind]
+    rows = list({id(p["row"]): p["row"] for p in entries}.values())
+    ours_slug = entries[0]["ours"]
+    name = NAMES[rows[0]["cfg"].generative]
+    for history in protocols:
+        table = []
+        for row in rows:
+            cfg = row["cfg"]
+            T1 = cfg.T if history == "gt" else table_T1(kind, cfg, args)
+            per_seed = {p["seed"]: cached_eval(p["dir"], cfg, history, T1, args, device)["overall"]["pred"]
+                        for p in entries if p["row"] is row and p["state"] == "done"}
+            table.append({"label": row["label"].format(name=name, T=cfg.T, T1=T1, N=cfg.N), "slug": row["slug"],
+                          "flags": row["flags"], "T1": T1, "seeds": sorted(per_seed), "per_seed": per_seed,
+                          **{m: seed_stats([v[m] for v in per_seed.values()]) for m in ("mpjpe", "angular")}})
+        ours = next((r["mpjpe"] for r in table if r["slug"] == ours_slug), None)
+        for r in table:
+            r["vs_ours"] = "Ours" if r["slug"] == ours_slug else versus(r["mpjpe"], ours)
+        title = TITLES[kind].format(name=name) + (f", {PROTOCOLS[history]}" if len(protocols) > 1 else "")
+        print_seed_table(f"{title}, toy MVPose3D; mean (range) over seeds {' '.join(map(str, args.seeds))}", table)
+        out[history] = table
+    return {"title": TITLES[kind].format(name=name), "protocols": out}
+
+
+def print_seed_table(title, rows):
+    width = max([len(r["label"]) for r in rows] + [24]) + 2
+
+    def cell(s):
+        return "-" if s is None else f"{s['mean']:.2f} ({s['lo']:.2f}-{s['hi']:.2f})"
+
+    print(f"\n{title}\n  {'Method':<{width}}{'MPJPE (mm)':>24}{'Ang. Err (deg)':>24}{'seeds':>7}  vs Ours")
+    for r in rows:
+        print(f"  {r['label']:<{width}}{cell(r['mpjpe']):>24}{cell(r['angular']):>24}{len(r['seeds']):>7}  {r['vs_ours']}")
+
+
+def pending_runs(plan, args):
+    """{run directory: (state, train.py argv)} of the runs not finished, Ours first; a run that several rows
+    resolve to is made with the shortest of their flags."""
+    todo = {}
+    for p in sorted(plan, key=lambda p: (p["row"]["slug"] != p["ours"], len(p["row"]["flags"]))):
+        if p["state"] != "done" and p["dir"] not in todo:
+            todo[p["dir"]] = (p["state"], train_argv(p["row"], p["dir"], p["seed"], p["state"], args))
+    return todo
+
+
+def tables(args, device):
+    """--table K...: train the runs not finished (--train), then print each table from the finished ones; the
+    others are listed with the command that makes each. Returns the report and the runs that failed."""
+    kinds = list(TABLES) if "all" in args.table else list(dict.fromkeys(args.table))
+    plan, failed = table_plan(kinds, args), []
+    todo = pending_runs(plan, args)
+    if args.train and todo:
+        print(f"{len(todo)} trainings to run in {args.runs_dir}, {args.jobs} at a time")
+        failed = train_runs([(d, argv) for d, (_, argv) in todo.items()], args.jobs)
+        for p in plan:
+            p["state"] = run_state(p["dir"])
+        todo = pending_runs(plan, args)
+    report = {f"table_{k}": {**run_table(k, plan, args, device), "runs_dir": args.runs_dir, "seeds": args.seeds}
+              for k in kinds}
+    if todo:
+        print(f"\n{len(todo)} runs not finished; --train makes them, or run:")
+        for state, argv in todo.values():
+            print(f"  {state:<8} python train.py {shlex.join(argv)}")
+    report["tables_missing"] = [{"dir": d, "state": st, "command": "python train.py " + shlex.join(argv)}
+                                for d, (st, argv) in todo.items()]
+    if args.plot_tables:
+        plot_tables(args.plot_tables, report, kinds)
+    return report, failed
+
+
+def plot_tables(folder, report, kinds):
+    """--plot-tables: FOLDER/table_K.png for each table with finished runs, a panel per protocol."""
+    for k in kinds:
+        t = report[f"table_{k}"]
+        panels = {PROTOCOLS[h]: [(r["label"], r["mpjpe"]["mean"], r["mpjpe"]["lo"], r["mpjpe"]["hi"],
+                                  r["vs_ours"] == "Ours") for r in rows if r["mpjpe"]]
+                  for h, rows in t["protocols"].items()}
+        panels = {h: rows for h, rows in panels.items() if rows}
+        if not panels:
+            print(f"table {k}: no finished runs, no plot")
+            continue
+        path = os.path.join(folder, f"table_{k}.png")
+        try:
+            data.save_table_bars(path, t["title"] + ", toy MVPose3D", panels)
+        except OSError as e:
+            fail(f"could not write {path}: {e.strerror or e}")
+        print(f"saved {path}")
 
 
 # -----------------------------------------------------------------------------
@@ -488,8 +804,22 @@ def _offset(s, gt, ts):
     return -gt.mean(-2, keepdim=True)
 
 
-def draw(res, seqs, args, parents):
-    """--plot: a grid of frames spread over the sequences; --gif: the first evaluated sequence."""
+def frame_errors(pred, gt):
+    """(E,) MPJPE of each evaluated frame in mm: pred, gt (E, J, >= 3) root-relative joints first."""
+    return 1000 * (pred[..., :3] - gt[..., :3]).norm(dim=-1).mean(-1)
+
+
+def drift_curve(res, key):
+    """--plot-drift: for each frame index t, key's MPJPE at t (mm) over the test sequences: (t, mean, q25, q75)."""
+    e, t = frame_errors(res[key], res["gt"]), res["t"]
+    ts = t.unique()  # sorted; a longer sequence adds frames the shorter ones lack
+    q = torch.stack([torch.quantile(e[t == k], torch.tensor([0.25, 0.75])) for k in ts])  # (F, 2)
+    return ts.numpy(), torch.stack([e[t == k].mean() for k in ts]).numpy(), q[:, 0].numpy(), q[:, 1].numpy()
+
+
+def draw(res, seqs, args, parents, name, baseline=None):
+    """--plot: a grid of frames spread over the sequences; --gif: the first evaluated sequence, beside the
+    baseline's predictions (baseline = (name, res, seqs) of --baseline-ckpt) on the frames both predict."""
     if args.plot:
         E, n = len(res["gt"]), 8
         frames = []
@@ -502,13 +832,21 @@ def draw(res, seqs, args, parents):
         data.save_prediction_png(args.plot, frames, parents)
         print(f"saved {args.plot}")
     if args.gif:
-        m = res["seq"] == res["seq"][0]
         s = seqs[int(res["seq"][0])]
-        t = res["t"][m]
-        off = _offset(s, res["gt"][m][..., :3], t.tolist())
-        data.save_sequence_gif(args.gif, [s["points"][k].numpy() for k in t.tolist()], (res["pred"][m][..., :3] + off).numpy(),
-                               (res["gt"][m][..., :3] + off).numpy(), parents)
-        print(f"saved {args.gif} ({len(t)} frames of {s['name']})")
+        runs = ([baseline] if baseline else []) + [(name, res, seqs)]
+        rows = []
+        for _, r, sq in runs:  # the rows of sequence s in each model's results (each has its own copy of the set)
+            k = next((i for i, x in enumerate(sq) if x["name"] == s["name"]), -1)
+            rows.append(torch.nonzero(r["seq"] == k).flatten())
+        t = sorted(set.intersection(*(set(r["t"][m].tolist()) for (_, r, _), m in zip(runs, rows))))
+        if not t:
+            fail(f"--gif: the baseline predicts no frame of {s['name']} that the model predicts")
+        rows = [m[torch.isin(r["t"][m], torch.tensor(t))] for (_, r, _), m in zip(runs, rows)]  # time order
+        gt = res["gt"][rows[-1]][..., :3]
+        off = _offset(s, gt, t)
+        preds = {(nm if baseline else ""): (r["pred"][m][..., :3] + off).numpy() for (nm, r, _), m in zip(runs, rows)}
+        data.save_side_by_side_gif(args.gif, [s["points"][k].numpy() for k in t], preds, (gt + off).numpy(), parents)
+        print(f"saved {args.gif} ({len(t)} frames of {s['name']}" + (f"; {' | '.join(preds)})" if baseline else ")"))
 
 
 # -----------------------------------------------------------------------------
@@ -556,66 +894,138 @@ def build_parser():
                    help="skip the seen/unseen-family and fixed/novel-sensor protocols printed after the main table")
     p.add_argument("--max-seqs", type=number(POSITIVE), default=None, help="evaluate this many test sequences, evenly spread (default: all)")
     p.add_argument("--tables", action="store_true", help="rerun tab:cmp_baselines(_ar), cmp_lack_prior, cmp_noisy, cmp_novel_sensor")
-    p.add_argument("--baseline-ckpt", metavar="CKPT", help="with --tables: a MOVIN checkpoint (train.py --model movin) "
-                   "whose row joins tab:cmp_baselines and tab:cmp_baselines_ar")
-    p.add_argument("--tables-from", nargs="+", metavar="CKPT", help="checkpoints for one --table, one row each")
-    p.add_argument("--table", choices=("sparse", "t", "ablation", "supp_ablation"), default=None,
-                   help="which multi-checkpoint table --tables-from prints (tab:cmp_sparse, cmp_t, ablation, supp_ablation)")
+    p.add_argument("--baseline-ckpt", metavar="CKPT", help="a MOVIN checkpoint (train.py --model movin): with --tables "
+                   "its row joins tab:cmp_baselines and tab:cmp_baselines_ar; with --gif it is drawn beside the model; "
+                   "with --plot-drift its curve joins the plot (at its own T)")
+    g = p.add_argument_group("multi-checkpoint tables (tab:ablation, supp_ablation, cmp_t, cmp_sparse, the cpu preset's additions)")
+    g.add_argument("--table", nargs="+", choices=(*TABLES, "all"), default=None,
+                   help="the tables to print: from --tables-from's checkpoints (one table), else from the runs in "
+                        "--runs-dir, one per row and seed (those not finished are listed with their train.py command)")
+    g.add_argument("--tables-from", nargs="+", metavar="CKPT", help="checkpoints for one --table, one row each, no seeds")
+    g.add_argument("--train", action="store_true", help="train (or --resume) the runs of the --table rows not finished")
+    g.add_argument("--seeds", nargs="+", type=number(NONNEGATIVE), default=[0],
+                   help="train.py --seed of each row's runs; the tables give the mean and range over them (default: 0)")
+    g.add_argument("--runs-dir", default="runs/tables", metavar="RUNS",
+                   help="a run per row and seed in RUNS/<slug>_s<seed>/. The slug comes from the row's resolved config: "
+                        "the fields that differ from the cpu preset as NAME-VALUE (NAME for a switch turned on), or "
+                        "preset-paper and those that differ from the paper's model where that is shorter, then the data "
+                        "options that differ from train.py's, joined by '_'; 'ours' for none (T-2, no-global, "
+                        "history-noise-p-0, preset-paper_epochs-9). Rows that resolve alike share a run. A run with "
+                        "best.pt and a finished log (or no log) is not retrained; one with last.pt is resumed; each "
+                        "protocol's numbers are cached in eval_*.json beside it (default: runs/tables)")
+    g.add_argument("--jobs", type=number(POSITIVE), default=1, help="--train: runs side by side (--threads 1 each unless --threads)")
+    g.add_argument("--train-flags", metavar="FLAGS", default="",
+                   help="train.py flags added to every row, e.g. '--epochs 3'; config fields and data options enter "
+                        "the slugs, other flags (--eval-every) do not")
+    g.add_argument("--plot-tables", metavar="DIR", help="DIR/table_<K>.png per table with finished runs: bars of MPJPE, "
+                   "the seed range as error bars, Ours highlighted")
     p.add_argument("--plot", metavar="PNG", help="grid of frames: prediction against ground truth over the cloud")
-    p.add_argument("--gif", metavar="GIF", help="one test sequence as an animation")
+    p.add_argument("--gif", metavar="GIF", help="one test sequence as an animation (beside --baseline-ckpt's, if given)")
+    p.add_argument("--plot-drift", metavar="PNG", help="rollout (--history ar) MPJPE against frame index, mean and "
+                   "interquartile band over the test sequences: the model, --baseline-ckpt, repeat last, constant velocity")
     p.add_argument("--json", metavar="PATH", help="all numbers, machine-readable")
     p.add_argument("--bench", action="store_true", help="streaming inference fps (B=1) and batched throughput, DM and OT-CFM")
     p.add_argument("--bench-frames", type=number(POSITIVE), default=30, help="streamed frames in --bench (default: 30)")
     return p
 
 
-def main(argv=None):
-    args = build_parser().parse_args(argv)
-    for path, flag in ((args.json, "--json"), (args.plot, "--plot"), (args.gif, "--gif")):
+def check_flags(args):
+    """Flags that cannot work together, or outputs that cannot be written: one line before anything loads."""
+    for path, flag in ((args.json, "--json"), (args.plot, "--plot"), (args.gif, "--gif"), (args.plot_drift, "--plot-drift")):
         if path:
             check_output(path, flag)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    device = resolve_device(args.device)
-    report = {}
-    if args.tables_from:
-        if not args.table:
-            die("--tables-from needs --table {sparse,t,ablation,supp_ablation}")
-        report["table_" + args.table] = multi_checkpoint_table(args.table, args.tables_from, args, device)
-        if not args.ckpt:
-            return _write_json(args, report)
-    if not args.ckpt and not args.bench:
-        die("--ckpt PATH is required (or --bench, or --tables-from)")
+    if args.plot_tables:
+        if os.path.exists(args.plot_tables) and not os.path.isdir(args.plot_tables):
+            die(f"--plot-tables {args.plot_tables} is a file, expected a folder")
+        try:
+            probe_dir(args.plot_tables)
+        except OSError as e:
+            die(f"--plot-tables {args.plot_tables}: cannot write there ({e.strerror or e})")
+    if args.tables_from and (not args.table or len(args.table) > 1 or args.table[0] not in ABLATION_KINDS):
+        die(f"--tables-from needs one --table of {', '.join(ABLATION_KINDS)}")
+    runner = [f for f, on in (("--train", args.train), ("--plot-tables", args.plot_tables),
+                              ("--train-flags", args.train_flags)) if on]
+    if runner and (not args.table or args.tables_from):
+        die(f"{runner[0]} works on the runs of --table K (without --tables-from)")
+    if args.plot_drift and not args.ckpt:
+        die("--plot-drift needs --ckpt")
+    if args.baseline_ckpt and not (args.tables or args.gif or args.plot_drift):
+        die("--baseline-ckpt adds rows to the --tables, a panel to the --gif or a curve to --plot-drift; give one")
+    if not (args.ckpt or args.bench or args.table):
+        die("--ckpt PATH is required (or --bench, or --table)")
 
-    if args.ckpt:
-        model, cfg, ckpt = _load(args.ckpt, device)
-        check_method(args, cfg, args.ckpt)
-        run = ckpt.get("run", {})
-        print(f"checkpoint {args.ckpt}: {NAMES[process(cfg)]}, step {ckpt['step']}, T={cfg.T} N={cfg.N} I={cfg.I}, "
-              f"val MPJPE {ckpt.get('metrics', {}).get('val_mpjpe', math.nan):.1f} mm")
-        report.update(checkpoint=args.ckpt, step=ckpt["step"], config=ckpt["config"])
-    else:
-        cfg, run = Point2PoseConfig(**PRESETS["cpu"]), {}
+
+def load_model(args, device, report):
+    """--ckpt's model, config and run options; with --bench alone, an untrained model of the cpu preset."""
+    if not args.ckpt:
         torch.manual_seed(0)
-        model = Point2Pose(cfg).to(device)
+        cfg = Point2PoseConfig(**PRESETS["cpu"])
         print("bench without --ckpt: an untrained model of train.py's default (cpu preset) config (timing only)")
+        return Point2Pose(cfg).to(device), cfg, {}
+    model, cfg, ckpt = _load(args.ckpt, device)
+    check_method(args, cfg, args.ckpt)
+    print(f"checkpoint {args.ckpt}: {NAMES[process(cfg)]}, step {ckpt['step']}, T={cfg.T} N={cfg.N} I={cfg.I}, "
+          f"val MPJPE {ckpt.get('metrics', {}).get('val_mpjpe', math.nan):.1f} mm")
+    report.update(checkpoint=args.ckpt, step=ckpt["step"], config=ckpt["config"])
     if args.infer_frames is not None and not 2 <= args.infer_frames <= cfg.T:
         die(f"--infer-frames must be in [2, T={cfg.T}], got {args.infer_frames}")
     if args.steps is not None and not 1 <= args.steps <= cfg.I:
         die(f"--steps must be in [1, I={cfg.I}], got {args.steps}")
-    if args.baseline_ckpt and not args.tables:
-        die("--baseline-ckpt adds a row to the --tables; give --tables too")
     if args.init == "noise" and args.history != "ar":
         die("--init noise needs --history ar (with ground-truth history there is no initial pose to replace)")
     if args.points is not None and not max(cfg.G, cfg.M) <= args.points <= cfg.N:
         die(f"--points must be in [{max(cfg.G, cfg.M)}, {cfg.N}] (from the checkpoint's max(G, M) to its training N; "
             f"more would pad the frames), got {args.points}")
-    ev = Evaluator(model, cfg, run, args, device)
+    return model, cfg, ckpt.get("run", {})
 
-    if args.bench:
-        ds = ev.dataset(cfg.N)
-        report["bench"] = bench(model, ds, args.bench_frames, device)
+
+def plot_drift(ev, baseline, args):
+    """--plot-drift: the rollout error of the model, of --baseline-ckpt (at its own T) and of the two trivial
+    baselines against frame index; the curves for --json."""
+    T1 = args.infer_frames or ev.cfg.T
+    _, res, _ = ev("ar", args.init, T1, args.points, args.noise)
+    curves = {f"{NAMES[ev.method]} (T={ev.cfg.T} -> T={T1})": drift_curve(res, "pred")}
+    if baseline is not None:
+        curves[f"{NAMES[baseline.method]} (T={baseline.cfg.T})"] = drift_curve(
+            baseline("ar", args.init, None, None, args.noise)[1], "pred")
+    curves.update({"repeat last frame": drift_curve(res, "repeat_last"), "constant velocity": drift_curve(res, "const_vel")})
+    try:
+        data.save_drift_png(args.plot_drift, curves, f"rollouts on the test split (own predictions as history, init "
+                            f"{args.init}):\nmean and interquartile range over the sequences")
+    except OSError as e:
+        fail(f"could not write --plot-drift {args.plot_drift}: {e.strerror or e}")
+    print(f"saved {args.plot_drift}")
+    return {k: dict(zip(("t", "mean", "q25", "q75"), (c.tolist() for c in v))) for k, v in curves.items()}
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
+    check_flags(args)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = resolve_device(args.device)
+    report = {}
+    if args.tables_from:
+        report["table_" + args.table[0]] = multi_checkpoint_table(args.table[0], args.tables_from, args, device)
+    elif args.table:
+        rep, failed = tables(args, device)
+        report.update(rep)
+        if failed:
+            _write_json(args, report)
+            fail(f"{len(failed)} trainings failed ({', '.join(failed)}); each one's train.out says why")
+    if not args.ckpt and not args.bench:
         return _write_json(args, report)
+
+    model, cfg, run = load_model(args, device, report)
+    ev = Evaluator(model, cfg, run, args, device)
+    if args.bench:
+        report["bench"] = bench(model, ev.dataset(cfg.N), args.bench_frames, device)
+        return _write_json(args, report)
+    baseline = None
+    if args.baseline_ckpt:
+        model_b, cfg_b, ckpt_b = _load(args.baseline_ckpt, device)
+        baseline = Evaluator(model_b, cfg_b, ckpt_b.get("run", {}), args, device)
+        report["baseline_checkpoint"] = args.baseline_ckpt
 
     summary, res, seqs = ev(args.history, args.init, args.infer_frames, args.points, args.noise)
     T1 = args.infer_frames or cfg.T
@@ -630,16 +1040,16 @@ def main(argv=None):
             print_generalisation(g, NAMES[ev.method], args.history)
             report["generalisation"] = g
     if args.plot or args.gif:
+        side = None  # the baseline's predictions under the same protocol, at its own T and N
+        if baseline is not None and args.gif:
+            side = (NAMES[baseline.method], *baseline(args.history, args.init, None, None, args.noise)[1:])
         try:
-            draw(res, seqs, args, cfg.parents)
+            draw(res, seqs, args, cfg.parents, NAMES[ev.method], side)
         except OSError as e:
             fail(f"could not write --plot / --gif: {e.strerror or e}")
+    if args.plot_drift:
+        report["drift_curves"] = plot_drift(ev, baseline, args)
     if args.tables:
-        baseline = None
-        if args.baseline_ckpt:
-            model_b, cfg_b, ckpt_b = _load(args.baseline_ckpt, device)
-            baseline = Evaluator(model_b, cfg_b, ckpt_b.get("run", {}), args, device)
-            report["baseline_checkpoint"] = args.baseline_ckpt
         report["tables"] = one_checkpoint_tables(ev, baseline)
     return _write_json(args, report)
 

@@ -383,7 +383,7 @@ def read_log(path, step):
             print(f"{path}: dropped its torn last line {line.strip()[:60]!r}")
         elif not ok:
             raise SystemExit(f"error: --resume: {path} line {k + 1} is not a log record: {line.strip()[:60]!r}")
-        elif rec["step"] <= step:
+        elif rec["step"] <= step and not rec.get("done"):  # a resumed run writes its own "done" when it ends
             kept.append(line if line.endswith("\n") else line + "\n")
     return kept
 
@@ -405,6 +405,19 @@ def skeleton_from_data(cfg, datasets, fixed):
 
 # -----------------------------------------------------------------------------
 # training
+
+
+def explicit_fields(args):
+    """The Point2PoseConfig fields given as flags (unset flags are absent from the parsed args)."""
+    return {f.name: getattr(args, f.name) for f in dataclasses.fields(Point2PoseConfig) if hasattr(args, f.name)}
+
+
+def resolve_config(args):
+    """The config a new run of these flags trains: the preset (MOVIN_PRESETS with --model movin), then the
+    flags given. ValueError for fields that do not fit together."""
+    explicit = explicit_fields(args)
+    presets = MOVIN_PRESETS if explicit.get("model") == "movin" else PRESETS
+    return Point2PoseConfig(**{**presets[args.preset], **explicit})
 
 
 def build_parser():
@@ -450,7 +463,7 @@ def main(argv=None):
     if args.threads:
         torch.set_num_threads(args.threads)
     device = resolve_device(args.device)
-    explicit = {f.name: getattr(args, f.name) for f in dataclasses.fields(Point2PoseConfig) if hasattr(args, f.name)}
+    explicit = explicit_fields(args)
     last_path, best_path, log_path = (os.path.join(args.out, n) for n in ("last.pt", "best.pt", "log.jsonl"))
 
     ckpt = None
@@ -473,8 +486,7 @@ def main(argv=None):
         run = dict(ckpt.get("run", {}))
     else:
         try:
-            presets = MOVIN_PRESETS if explicit.get("model") == "movin" else PRESETS
-            cfg = Point2PoseConfig(**{**presets[args.preset], **explicit})
+            cfg = resolve_config(args)
         except ValueError as e:  # fields that do not fit together, e.g. --N 16 under the G = 32 patches
             parser.error(str(e))
         run = {"preset": args.preset}
@@ -543,7 +555,8 @@ def main(argv=None):
     print(f"baselines on the validation windows: repeat last frame {ref['repeat_last_mpjpe']:.1f} mm"
           + (f", constant velocity {ref['const_vel_mpjpe']:.1f} mm" if "const_vel_mpjpe" in ref else ""))
 
-    # log.jsonl: one line per progress / validation line; on resume, drop what came after the checkpoint.
+    # log.jsonl: one line per progress / validation line, and a "done" line at the end; on resume, drop what came
+    # after the checkpoint.
     # A new run (--overwrite) removes the old run's checkpoints, so best.pt is never an older run's.
     old = read_log(log_path, step) if ckpt is not None else []
     for path in (last_path, best_path) if ckpt is None else ():
@@ -634,6 +647,7 @@ def main(argv=None):
         else:
             print(f"done: {step} steps in {fmt_time(time.time() - t_start)}; best val MPJPE "
                   f"{metrics['best_val_mpjpe']:.1f} mm at step {metrics.get('best_step')}; {best_path}")
+            log({"step": step, "done": True})  # a finished run: sample.py --table --train does not resume it
     finally:
         signal.signal(signal.SIGINT, previous_handler)
         try:
