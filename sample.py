@@ -473,8 +473,9 @@ TRAIN_PY = os.path.join(os.path.dirname(os.path.abspath(__file__)), "train.py")
 
 
 def _slug_value(v):
-    return ",".join(map(str, v)) if isinstance(v, tuple) else str(v).lower() if isinstance(v, bool) else f"{v:g}" \
-        if isinstance(v, float) else str(v)
+    if isinstance(v, tuple):  # parents
+        return ",".join(map(str, v))
+    return str(v).lower() if isinstance(v, bool) else f"{v:g}" if isinstance(v, float) else str(v)
 
 
 def config_slug(cfg, run):
@@ -610,9 +611,12 @@ def cached_eval(d, row_cfg, history, T1, args, device):
     summary = Evaluator(model, cfg, ckpt.get("run", {}), args, device)(history, T1=min(T1, cfg.T))[0]
     print(f"  {path}: {history} history, T={cfg.T} -> T={min(T1, cfg.T)}: MPJPE "
           f"{summary['overall']['pred']['mpjpe']:.2f} mm", file=sys.stderr)
-    with open(cache + ".tmp", "w") as f:
-        json.dump({"key": key, "summary": summary}, f)
-    os.replace(cache + ".tmp", cache)
+    try:
+        with open(cache + ".tmp", "w") as f:
+            json.dump({"key": key, "summary": summary}, f)
+        os.replace(cache + ".tmp", cache)  # a reader never sees half a file
+    except OSError as e:
+        fail(f"could not write {cache} ({e.strerror or e})")
     return summary
 
 
@@ -915,7 +919,7 @@ def build_parser():
                         "protocol's numbers are cached in eval_*.json beside it (default: runs/tables)")
     g.add_argument("--jobs", type=number(POSITIVE), default=1, help="--train: runs side by side (--threads 1 each unless --threads)")
     g.add_argument("--train-flags", metavar="FLAGS", default="",
-                   help="train.py flags added to every row, e.g. '--epochs 3'; config fields and data options enter "
+                   help="train.py flags added to every row, e.g. --train-flags='--epochs 3'; config fields and data options enter "
                         "the slugs, other flags (--eval-every) do not")
     g.add_argument("--plot-tables", metavar="DIR", help="DIR/table_<K>.png per table with finished runs: bars of MPJPE, "
                    "the seed range as error bars, Ours highlighted")

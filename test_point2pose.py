@@ -1430,6 +1430,10 @@ def test_train_refuses_bad_flags_before_anything_loads_or_is_written(tmp_path, f
     (["--bench-frames", "0"], "argument --bench-frames: must be an integer >= 1"),
     (["--json", "{tmp}"], "is a directory"),
     (["--plot", "/sys/p2p.png"], "cannot write in /sys"),
+    (["--train"], "--train works on the runs of --table K"),
+    (["--table", "additions", "--tables-from", "{tmp}/a.pt"], "--tables-from needs one --table of sparse, t"),
+    (["--table", "t", "--train-flags=--out x"], "--train-flags: --out is set by the table"),
+    (["--plot-drift", "/sys/d.png"], "cannot write in /sys"),
 ])
 def test_sample_refuses_bad_flags_before_evaluating(trained, data_root, tmp_path, flags, message):
     flags = [f.replace("{tmp}", str(tmp_path)) for f in flags]
@@ -1689,3 +1693,130 @@ def test_tables_with_a_baseline_checkpoint_have_a_movin_row_where_the_paper_has_
     for table, rows in rep["tables"].items():
         labels = [r["label"] for r in rows]
         assert ("MOVIN" in labels) == (table in ("cmp_baselines", "cmp_baselines_ar")), (table, labels)
+
+
+# --- sample.py --table K: a run directory per row and seed, cached evaluations, seeds as mean and range --------
+
+def slug(*flags):
+    return sample.config_slug(*sample.resolve_row(list(flags)))
+
+
+def test_a_run_directory_is_named_by_the_fields_that_differ_from_the_cpu_or_the_paper_preset():
+    assert slug() == "ours"
+    assert [slug("--T", "2"), slug("--no-global"), slug("--heading-frame", "false"), slug("--history-noise-p", "0")] \
+        == ["T-2", "no-global", "heading-frame-false", "history-noise-p-0"]
+    assert slug("--preset", "paper", "--epochs", "9") == "preset-paper_epochs-9"   # shorter than the cpu preset's diff
+    assert slug("--N", "128", "--data-size", "tiny") == "N-128_data-size-tiny"      # data options too
+
+
+def test_rows_that_resolve_to_the_same_config_share_one_run_directory():
+    args = sample.build_parser().parse_args(["--table", "all", "--runs-dir", "R", "--seeds", "3"])
+    plan = sample.table_plan(list(sample.TABLES), args)
+    by_dir = {}
+    for p in plan:
+        by_dir.setdefault(p["dir"], []).append(train.config_to_dict(p["row"]["cfg"]))
+    assert all(all(c == cs[0] for c in cs) for cs in by_dir.values())             # one config per directory
+    assert len({json.dumps(cs[0], sort_keys=True) for cs in by_dir.values()}) == len(by_dir)  # one directory per config
+    ours = [p["row"]["label"] for p in plan if p["dir"] == os.path.join("R", "ours_s3")]
+    assert len(ours) == 5 and "= the cpu preset (Ours)" in ours[-1]       # the paper + every addition is Ours
+    assert slug("--T", "4") == "ours" and len(by_dir) == 21
+
+
+TABLE_FLAGS = " ".join(TINY + ["--epochs", "2", "--data-size", "tiny"])  # the `trained` fixture's run
+
+
+@pytest.fixture(scope="module")
+def finished_runs(trained, tmp_path_factory):
+    """supp_ablation's two rows at seed 0, finished: Ours with its log's done record, the other a bare best.pt."""
+    runs = tmp_path_factory.mktemp("runs")
+    for d, log in (("ours", True), ("pc-last-frame-only", False)):
+        slug_d = slug(*(["--pc-last-frame-only"] if d != "ours" else []), *TABLE_FLAGS.split())
+        os.makedirs(runs / f"{slug_d}_s0")
+        torch.save(torch.load(trained / "best.pt", weights_only=True), runs / f"{slug_d}_s0" / "best.pt")
+        if log:
+            (runs / f"{slug_d}_s0" / "log.jsonl").write_text('{"step": 4, "loss": 1.0}\n{"step": 4, "done": true}\n')
+    return runs
+
+
+def table_argv(runs, data_root, *extra):
+    return ["--table", "supp_ablation", "--runs-dir", str(runs), "--train-flags", TABLE_FLAGS, "--data-root", data_root,
+            "--steps", "1", "--max-seqs", "1", *extra]
+
+
+def test_a_table_whose_runs_are_finished_does_not_call_train_py(finished_runs, data_root, monkeypatch):
+    monkeypatch.setattr(sample, "_launch", lambda *a: pytest.fail(f"train.py was started: {a}"))
+    rep = sample.main(table_argv(finished_runs, data_root, "--train"))
+    rows = rep["table_supp_ablation"]["protocols"]["ar"]
+    assert [r["seeds"] for r in rows] == [[0], [0]] and rep["tables_missing"] == []
+    assert rows[0]["vs_ours"] == "Ours" and rows[1]["vs_ours"] in ("tie", "better", "worse")
+
+
+class FakeRun:
+    """A train.py subprocess that has ended at once, successfully."""
+    returncode = 0
+
+    def poll(self):
+        return 0
+
+
+def test_unfinished_runs_are_resumed_and_missing_ones_trained_with_their_row_flags(tmp_path, data_root, monkeypatch):
+    ours = tmp_path / f"{slug(*TABLE_FLAGS.split())}_s0"
+    os.makedirs(ours)
+    (ours / "last.pt").write_bytes(b"")                                 # stopped before the end: no done record
+    (ours / "log.jsonl").write_text('{"step": 2, "loss": 1.0}\n')
+    started = []
+    monkeypatch.setattr(sample, "_launch", lambda argv, log: started.append(argv) or FakeRun())
+    rep = sample.main(table_argv(tmp_path, data_root, "--train", "--seeds", "0", "1", "--jobs", "2"))
+    assert started[0] == ["--resume", "--out", str(ours), "--data-root", data_root, "--threads", "1"]
+    assert started[1] == TABLE_FLAGS.split() + ["--seed", "1", "--out", str(ours)[:-1] + "1", "--data-root", data_root,
+                                                "--threads", "1"]
+    assert len(started) == 4 and sum("--pc-last-frame-only" in a for a in started) == 2
+    assert len(rep["tables_missing"]) == 4                            # the fake runs wrote nothing
+
+
+def test_a_protocols_numbers_are_cached_beside_the_checkpoint_until_it_changes(finished_runs, data_root, monkeypatch):
+    sample.main(table_argv(finished_runs, data_root))
+    monkeypatch.setattr(sample, "evaluate", lambda *a, **k: pytest.fail("evaluated again"))
+    first = sample.main(table_argv(finished_runs, data_root))["table_supp_ablation"]["protocols"]["ar"]
+    ckpt = finished_runs / f"{slug(*TABLE_FLAGS.split())}_s0"
+    assert len(list(ckpt.glob("eval_ar-T3_*.json"))) == 1
+    os.utime(ckpt / "best.pt", ns=(1, 1))                                # another checkpoint: evaluated anew
+    with pytest.raises(pytest.fail.Exception, match="evaluated again"):
+        sample.main(table_argv(finished_runs, data_root))
+    assert first[0]["mpjpe"]["n"] == 1
+
+
+def test_seed_stats_are_mean_and_range_and_overlapping_ranges_tie():
+    assert sample.seed_stats([3.0, 1.0, 2.0]) == {"mean": 2.0, "lo": 1.0, "hi": 3.0, "n": 3}
+    ours = sample.seed_stats([10.0, 12.0])
+    assert sample.versus(sample.seed_stats([11.0, 15.0]), ours) == "tie"
+    assert sample.versus(sample.seed_stats([12.0, 13.0]), ours) == "tie"         # touching ends overlap
+    assert sample.versus(sample.seed_stats([8.0, 9.9]), ours) == "better"
+    assert sample.versus(sample.seed_stats([12.5]), ours) == "worse"
+    assert sample.versus(None, ours) == "" and sample.seed_stats([]) is None
+
+
+def test_plot_tables_draws_a_bar_chart_per_table_from_the_cached_runs(finished_runs, data_root, tmp_path, capsys):
+    sample.main(table_argv(finished_runs, data_root, "--plot-tables", str(tmp_path / "bars")))
+    assert open(tmp_path / "bars" / "table_supp_ablation.png", "rb").read(4) == b"\x89PNG"
+
+
+def test_drift_plot_has_a_curve_per_model_and_trivial_baseline(trained, movin_trained, data_root, tmp_path):
+    rep = sample.main(["--ckpt", str(trained / "best.pt"), "--baseline-ckpt", str(movin_trained / "best.pt"),
+                       "--plot-drift", str(tmp_path / "drift.png"), "--data-root", data_root, "--steps", "1",
+                       "--max-seqs", "2", "--no-generalisation"])
+    curves = rep["drift_curves"]
+    assert [k.split(" (")[0] for k in curves] == ["Point2Pose_OT-CFM", "MOVIN", "repeat last frame", "constant velocity"]
+    c = curves["repeat last frame"]
+    assert c["t"] == list(range(3, 12)) and all(lo <= hi for lo, hi in zip(c["q25"], c["q75"]))
+    assert open(tmp_path / "drift.png", "rb").read(4) == b"\x89PNG"
+
+
+def test_gif_with_a_baseline_checkpoint_shows_the_two_models_side_by_side(trained, movin_trained, data_root, tmp_path):
+    from PIL import Image
+    argv = ["--ckpt", str(trained / "best.pt"), "--data-root", data_root, "--steps", "1", "--max-seqs", "1",
+            "--no-generalisation"]
+    sample.main(argv + ["--gif", str(tmp_path / "one.gif")])
+    sample.main(argv + ["--gif", str(tmp_path / "two.gif"), "--baseline-ckpt", str(movin_trained / "best.pt")])
+    one, two = Image.open(tmp_path / "one.gif"), Image.open(tmp_path / "two.gif")
+    assert two.format == "GIF" and two.size[0] == 2 * one.size[0] and two.n_frames == one.n_frames == 9
