@@ -396,7 +396,7 @@ def read_log(path, step):
             print(f"{path}: dropped its torn last line {line.strip()[:60]!r}")
         elif not ok:
             raise SystemExit(f"error: --resume: {path} line {k + 1} is not a log record: {line.strip()[:60]!r}")
-        elif rec["step"] <= step:
+        elif rec["step"] <= step and not rec.get("done"):  # a resumed run writes its own "done" when it ends
             kept.append(line if line.endswith("\n") else line + "\n")
     return kept
 
@@ -418,6 +418,19 @@ def skeleton_from_data(cfg, datasets, fixed):
 
 # -----------------------------------------------------------------------------
 # training
+
+
+def explicit_fields(args):
+    """The Point2PoseConfig fields given as flags (unset flags are absent from the parsed args)."""
+    return {f.name: getattr(args, f.name) for f in dataclasses.fields(Point2PoseConfig) if hasattr(args, f.name)}
+
+
+def resolve_config(args):
+    """The config a new run of these flags trains: the preset (MOVIN_PRESETS with --model movin), then the
+    flags given. ValueError for fields that do not fit together."""
+    explicit = explicit_fields(args)
+    presets = MOVIN_PRESETS if explicit.get("model") == "movin" else PRESETS
+    return Point2PoseConfig(**{**presets[args.preset], **explicit})
 
 
 def build_parser():
@@ -462,7 +475,7 @@ def configure(parser, args):
     """The run's config: OUT/last.pt's with --resume (flags given override it; the weights must still fit), else
     the preset's with the flags over it. Returns cfg, run (preset, seed, data), ckpt (or None), model (or None)
     and the flags given for config fields."""
-    explicit = {f.name: getattr(args, f.name) for f in dataclasses.fields(Point2PoseConfig) if hasattr(args, f.name)}
+    explicit = explicit_fields(args)
     ckpt, model = None, None
     if args.resume:
         try:
@@ -483,8 +496,7 @@ def configure(parser, args):
         run = dict(ckpt.get("run", {}))
     else:
         try:
-            presets = MOVIN_PRESETS if explicit.get("model") == "movin" else PRESETS
-            cfg = Point2PoseConfig(**{**presets[args.preset], **explicit})
+            cfg = resolve_config(args)
         except ValueError as e:  # fields that do not fit together, e.g. --N 16 under the G = 32 patches
             parser.error(str(e))
         run = {"preset": args.preset}
@@ -721,6 +733,7 @@ def train_loop(s):
         else:
             print(f"done: {s.step} steps in {fmt_time(time.time() - t_start)}; best val MPJPE "
                   f"{s.metrics['best_val_mpjpe']:.1f} mm at step {s.metrics.get('best_step')}; {s.best_path}")
+            log(s, {"step": s.step, "done": True})  # a finished run: sample.py --table --train does not resume it
     finally:
         signal.signal(signal.SIGINT, previous_handler)
     return s.metrics
