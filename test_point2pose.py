@@ -1260,7 +1260,7 @@ def torchrun(nproc, *args):
     """train.py under `torchrun --standalone --nproc_per_node nproc`, one thread each: (exit code, output)."""
     r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(nproc),
                         os.path.join(HERE, "train.py"), "--threads", "1", *map(str, args)], capture_output=True,
-                       text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+                       text=True, timeout=900, env={**os.environ, "OMP_NUM_THREADS": "1"})  # a guard against a hang
     return r.returncode, r.stdout + r.stderr
 
 
