@@ -957,6 +957,7 @@ def check_flags(args):
         die("--baseline-ckpt adds rows to the --tables, a panel to the --gif or a curve to --plot-drift; give one")
     if not (args.ckpt or args.bench or args.table):
         die("--ckpt PATH is required (or --bench, or --table)")
+    args.seeds = list(dict.fromkeys(args.seeds))  # a seed given twice is one run
 
 
 def load_model(args, device, report):
