@@ -1330,6 +1330,44 @@ class Point2PoseTracker:
         self.history[r] = torch.cat([history[:, 1:], x[:, None]], 1)
         return x
 
+# ----------------------------------------------------------------------------------------------------
+# Timing: the one clock of train.py --bench, sample.py --bench and sample.py --bench-ops
+
+def _sync(device):
+    """Wait for a CUDA device's queued kernels (they run asynchronously), so that a clock reads finished work."""
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def bench_clock(device):
+    """The clock of the benches: on CUDA the wall clock (time.perf_counter); on the CPU the process's CPU time
+    (time.process_time), which on a shared machine leaves out the other programs' turns that the wall clock
+    counts. It sums over threads, so it equals the wall time of an unshared machine with one thread (--threads 1)."""
+    return time.perf_counter if torch.device(device).type == "cuda" else time.process_time
+
+
+def time_call(fn, device="cpu", min_time=0.5, min_runs=3, warmup=1):
+    """Seconds of each call of fn() on `bench_clock(device)`, a list: `warmup` untimed calls, then at least
+    min_runs calls and min_time seconds of that clock in all, each call synced (`_sync`). The median is the
+    figure to report; the minimum, a peak."""
+    clock = bench_clock(device)
+    for _ in range(warmup):
+        fn()
+    _sync(device)
+    times, end = [], clock() + min_time
+    while len(times) < min_runs or clock() < end:
+        t0 = clock()
+        fn()
+        _sync(device)
+        times.append(clock() - t0)
+    return times
+
+
+def median(xs):
+    """The median of a list of numbers (the upper one of the middle two for an even count)."""
+    return sorted(xs)[len(xs) // 2]
+
+
 if __name__ == "__main__":
     import argparse
     from torch.utils import benchmark

@@ -33,7 +33,7 @@ import time
 import torch
 
 import data
-from point2pose import PRESETS, Point2Pose, Point2PoseConfig, Point2PoseTracker, angular_error, mpjpe
+from point2pose import PRESETS, Point2Pose, Point2PoseConfig, Point2PoseTracker, _sync, angular_error, median, mpjpe, time_call
 from point2pose import NONNEGATIVE, POSITIVE, Range
 from train import ArgumentParser, CheckpointError, load_checkpoint, make_dataset, number, probe_dir, resolve_device
 
@@ -419,12 +419,84 @@ def multi_checkpoint_table(kind, paths, args, device):
 
 
 # -----------------------------------------------------------------------------
+# --bench-ops: the geometry and OT hot paths against the libraries that do the same
+
+
+def _peer(name):
+    """The optional peer module `name` (scipy, open3d, sklearn, fpsample), or None: --bench-ops only."""
+    try:
+        return __import__(name)
+    except ImportError:
+        return None
+
+
+def _op_cases(rng):
+    """(operation, case, ours, peer name, peer or None): each a zero-argument callable on fixed inputs."""
+    import numpy as np
+    from point2pose import farthest_point_sample, knn, ot_pair
+    scipy, o3d, sklearn, fpsample = (_peer(n) for n in ("scipy", "open3d", "sklearn", "fpsample"))
+    if scipy is not None:
+        from scipy.optimize import linear_sum_assignment
+        from scipy.spatial import cKDTree
+        from scipy.spatial.distance import cdist
+    if sklearn is not None:
+        from sklearn.cluster import DBSCAN
+    cases = []
+    for B in (32, 256):                                            # the flattened pose: J x 9 = 216
+        a, b = rng.standard_normal((B, 216)), rng.standard_normal((B, 216))
+        ta, tb = torch.from_numpy(a).float(), torch.from_numpy(b).float()
+        cases.append(("ot_pair", f"B={B} D=216", lambda ta=ta, tb=tb: ot_pair(ta, tb), "scipy cdist + linear_sum_assignment",
+                      scipy and (lambda a=a, b=b: linear_sum_assignment(cdist(a, b, "sqeuclidean")))))
+    body = np.concatenate([rng.normal(0, [0.2, 0.15, 0.5], (4900, 3)), rng.uniform(-1.5, 1.5, (100, 3))])
+    if o3d is not None:
+        sor_peer, sor_name = (lambda: o3d.geometry.PointCloud(o3d.utility.Vector3dVector(body))
+                              .remove_statistical_outlier(20, 2.0)), "open3d remove_statistical_outlier"
+    else:
+        sor_name = "scipy cKDTree + the same statistic (open3d not installed)"
+        sor_peer = scipy and (lambda: _sor_ckdtree(cKDTree, body, 20, 2.0))
+    cases.append(("statistical_outlier_removal", "N=5000 k=20", lambda: data.statistical_outlier_removal(body, 20, 2.0),
+                  sor_name, sor_peer))
+    clouds = torch.from_numpy(rng.normal(0, 0.3, (128, 256, 3))).float()
+    centres = clouds[:, :32].contiguous()
+    c_np, q_np = clouds.numpy(), centres.numpy()
+    cases.append(("patch knn", "B=128 G=32 N=256 k=16", lambda: knn(centres, clouds, 16), "scipy cKDTree per cloud",
+                  scipy and (lambda: [cKDTree(c).query(q, 16) for c, q in zip(c_np, q_np)])))
+    for B, N, n in ((128, 256, 32), (1, 10000, 256)):
+        p = torch.from_numpy(rng.normal(0, 0.3, (B, N, 3))).float()
+        cases.append(("farthest_point_sample", f"B={B} N={N} -> {n}", lambda p=p, n=n: farthest_point_sample(p, n),
+                      "fpsample fps_sampling per cloud",
+                      fpsample and (lambda p=p.numpy(), n=n: [fpsample.fps_sampling(c, n, start_idx=0) for c in p])))
+    blobs = np.concatenate([rng.normal(c, 0.05, (500, 3)) for c in rng.uniform(-1, 1, (4, 3))]
+                           + [rng.uniform(-1.5, 1.5, (100, 3))])
+    cases.append(("dbscan", "N=2100 eps=0.1 min=5", lambda: data.dbscan(blobs, 0.1, 5), "sklearn DBSCAN",
+                  sklearn and (lambda: DBSCAN(eps=0.1, min_samples=5).fit_predict(blobs))))
+    return cases
+
+
+def _sor_ckdtree(cKDTree, x, k, std_ratio):
+    """SOR's statistic with scipy's kd-tree: the peer of --bench-ops when open3d is missing."""
+    d = cKDTree(x).query(x, k + 1)[0][:, 1:].mean(1)
+    return d <= d.mean() + std_ratio * d.std(ddof=1)
+
+
+def bench_ops(min_time=1.0):
+    """Median ms of each hot path and of its library peer where that imports (a missing one: "not installed"),
+    on the CPU; ratio = ours / peer. Returns {operation: {case: {...}}}."""
+    import numpy as np
+    print(f"bench-ops: torch {torch.__version__}, {torch.get_num_threads()} threads, CPU; median ms")
+    print(f"  {'operation':<28} {'case':<24} {'ours ms':>9} {'peer ms':>9} {'ratio':>7}  peer")
+    out = {}
+    for op, case, ours, name, peer in _op_cases(np.random.default_rng(0)):
+        t = median(time_call(ours, min_time=min_time)) * 1e3
+        tp = None if not peer else median(time_call(peer, min_time=min_time)) * 1e3
+        row = f"{tp:9.2f} {t / tp:7.2f}  {name}" if tp else f"{'-':>9} {'-':>7}  {name.split(' ')[0]}: not installed"
+        print(f"  {op:<28} {case:<24} {t:9.2f} {row}", flush=True)
+        out.setdefault(op, {})[case] = {"ours_ms": t, "peer_ms": tp, "ratio": None if tp is None else t / tp, "peer": name}
+    return out
+
+
+# -----------------------------------------------------------------------------
 # --bench: streaming autoregressive inference from the raw cloud, and batched throughput
-
-
-def _sync(device):
-    if str(device).startswith("cuda"):
-        torch.cuda.synchronize()
 
 
 @torch.inference_mode()
@@ -565,6 +637,9 @@ def build_parser():
     p.add_argument("--gif", metavar="GIF", help="one test sequence as an animation")
     p.add_argument("--json", metavar="PATH", help="all numbers, machine-readable")
     p.add_argument("--bench", action="store_true", help="streaming inference fps (B=1) and batched throughput, DM and OT-CFM")
+    p.add_argument("--bench-ops", action="store_true",
+                   help="time ot_pair, SOR, patch kNN, FPS and DBSCAN against scipy / open3d / sklearn / fpsample where "
+                        "installed (none is a dependency) and exit")
     p.add_argument("--bench-frames", type=number(POSITIVE), default=30, help="streamed frames in --bench (default: 30)")
     return p
 
@@ -578,6 +653,9 @@ def main(argv=None):
         torch.set_num_threads(args.threads)
     device = resolve_device(args.device)
     report = {}
+    if args.bench_ops:
+        report["bench_ops"] = bench_ops()
+        return _write_json(args, report)
     if args.tables_from:
         if not args.table:
             die("--tables-from needs --table {sparse,t,ablation,supp_ablation}")
