@@ -1,6 +1,8 @@
 """The paper's claims, one test each: the model (point2pose.py), the data (data.py), the CLIs (train.py,
-sample.py). Run: python -m pytest -q test_point2pose.py"""
+sample.py). Run: python -m pytest -q test_point2pose.py (-m "not slow": without the trainings, subprocesses
+and data builds, in about half a minute)"""
 import dataclasses
+import inspect
 import itertools
 import json
 import math
@@ -10,6 +12,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 
 import numpy as np
 import pytest
@@ -1895,3 +1898,23 @@ def test_gif_with_a_baseline_checkpoint_shows_the_two_models_side_by_side(traine
     sample.main(argv + ["--gif", str(tmp_path / "two.gif"), "--baseline-ckpt", str(movin_trained / "best.pt")])
     one, two = Image.open(tmp_path / "one.gif"), Image.open(tmp_path / "two.gif")
     assert two.format == "GIF" and two.size[0] == 2 * one.size[0] and two.n_frames == one.n_frames == 9
+
+
+# --- slow tests: trainings, subprocesses and data builds (python -m pytest -m "not slow" runs the rest) -----------
+
+SLOW_FIXTURES = {"trained", "movin_trained", "data_root", "tiny_train", "tiny_root"}
+SLOW_TESTS = {
+    "test_a_damaged_cache_is_reported_and_rebuilt", "test_benches", "test_end_to_end", "test_fused_views_have_more_points",
+    "test_clis_report_a_malformed_npz_in_one_line_and_write_nothing", "test_every_ablation_builds_trains_one_step_and_samples",
+    "test_dataset_is_deterministic_for_a_seed_and_n_changes_without_rebuilding", "test_the_18_actions_are_distinct",
+    "test_gif_with_a_baseline_checkpoint_shows_the_two_models_side_by_side", "test_plots_write_png_and_gif",
+    "test_overfitting_one_batch_loss_falls_5x_and_sample_recovers_joints", "test_overwrite_replaces_the_run",
+    "test_resume_drops_a_torn_last_log_line", "test_resume_gives_the_same_losses",
+    "test_sample_refuses_bad_flags_before_evaluating", "test_train_refuses_an_out_it_cannot_or_should_not_write",
+    "test_train_refuses_bad_flags_before_anything_loads_or_is_written",
+    "test_two_torchrun_processes_stopped_and_resumed_give_the_one_process_losses", "test_gpc_brings_noisy_clouds_back_to_the_body_surface"}
+warnings.filterwarnings("ignore", message="Unknown pytest.mark.slow", category=pytest.PytestUnknownMarkWarning)
+for _name, _test in list(globals().items()):
+    if _name.startswith("test_") and callable(_test) and (
+            _name in SLOW_TESTS or SLOW_FIXTURES & set(inspect.signature(_test).parameters)):
+        globals()[_name] = pytest.mark.slow(_test)
