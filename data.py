@@ -662,11 +662,69 @@ def statistical_outlier_removal(points, k=16, std_ratio=2.0, dist=None):
         return np.ones(N, bool)
     if dist is not None:
         d = torch.from_numpy(np.asarray(dist, np.float64)).topk(k + 1, 1, largest=False)[0]
-    else:                                                           # kNN by row blocks: never the N x N matrix
-        x = torch.as_tensor(np.asarray(points, np.float64))
-        d = torch.cat([torch.cdist(x[a:a + 1024], x).topk(k + 1, 1, largest=False)[0] for a in range(0, N, 1024)])
-    d = (d.sum(1) / k).numpy()                                      # the k + 1 smallest hold itself, at distance 0
+        d = (d.sum(1) / k).numpy()                                  # the k + 1 smallest hold itself, at distance 0
+    else:
+        d = knn_mean_distance(np.asarray(points, np.float64), k)
     return d <= d.mean() + std_ratio * d.std(ddof=1)
+
+
+def knn_mean_distance(x, k, block=2):
+    """Mean distance of each point of x (N, 3) to its k nearest others (itself excluded), exact, without the
+    N x N matrix. Blocks of side block * h, h first the median k-th neighbour distance of 64 sampled points:
+    each block's points are compared with the points of the block grown by h (`_grid_pass`), which finds
+    every neighbour of a point p nearer than m_p, p's distance to the grown block's faces (>= h). The points
+    whose k-th distance found exceeds m_p (outliers, sparse parts) go again with h doubled; the last few, or
+    when h reaches the cloud's extent, are compared with all. -> (N,)."""
+    N = len(x)
+    rel = x - x.min(0)                                                  # (N, 3), >= 0
+    extent = float(rel.max())
+    h = max(float(np.median(_k_smallest(x[np.linspace(0, N - 1, min(N, 64)).astype(int)], x, k).max(1))),
+            extent / 256) or 1.0
+    out, todo = np.empty(N), np.arange(N)
+    while len(todo) > 64 and h < extent:
+        todo = _grid_pass(rel, todo, k, h, block, out)
+        h *= 2
+    if len(todo):
+        out[todo] = _k_smallest(x[todo], x, k).sum(1)
+    return out / k
+
+
+def _grid_pass(rel, todo, k, h, block, out):
+    """One pass of `knn_mean_distance` over the points todo: out[p] = the sum of p's k + 1 smallest distances
+    (itself, at 0, among them) where they are certain, the rest returned (their indices)."""
+    blk = np.floor(rel[todo] / (block * h)).astype(np.int64)            # (n, 3) block of each point
+    dims = blk.max(0) + 1
+    key = (blk[:, 0] * dims[1] + blk[:, 1]) * dims[2] + blk[:, 2]
+    order = np.argsort(key, kind="stable")
+    starts = np.flatnonzero(np.r_[True, key[order][1:] != key[order][:-1]])
+    by_x = np.argsort(rel[:, 0])                                        # candidates: an x slab, then y and z
+    xs, ys, zs = rel[by_x].T.copy()
+    left = []
+    for a, b in zip(starts, np.r_[starts[1:], len(todo)]):
+        lo = blk[order[a]] * block * h - h                              # the grown block [lo, hi)
+        hi = lo + (block + 2) * h
+        s, e = np.searchsorted(xs, (lo[0], hi[0]))
+        y, z = ys[s:e], zs[s:e]
+        near = by_x[s:e][(y >= lo[1]) & (y < hi[1]) & (z >= lo[2]) & (z < hi[2])]
+        own = todo[order[a:b]]
+        if len(near) <= k:                                              # fewer than k others
+            left.append(own)
+            continue
+        d = _k_smallest(rel[own], rel[near], k)                         # (n, k + 1)
+        margin = np.minimum(rel[own] - lo, hi - rel[own]).min(1)        # (n,) distance to the faces
+        sure = d[:, -1] < margin * (1 - 1e-9)                           # (rounding: a little inside)
+        out[own[sure]] = d[sure].sum(1)
+        left.append(own[~sure])
+    return np.concatenate(left)
+
+
+def _k_smallest(q, x, k):
+    """The k + 1 smallest distances (unordered) of each point of q (Q, 3) to x (N, 3), N > k: itself, at 0,
+    is one of them when q is in x. From exact coordinate differences. -> (Q, k + 1)."""
+    d2 = np.square(q[:, None, 0] - x[None, :, 0])                      # (Q, N)
+    for c in (1, 2):
+        d2 += np.square(q[:, None, c] - x[None, :, c])
+    return np.sqrt(np.partition(d2, k, axis=1)[:, :k + 1])
 
 
 def _pixel_components(mask):

@@ -243,30 +243,58 @@ def _argmax_rows(x):
 
 
 def square_distance(a, b):
-    """Exact pairwise squared distances. a (B, G, 3), b (B, N, 3) -> (B, G, N)."""
-    return (a[:, :, None, :] - b[:, None, :, :]).square().sum(-1)
+    """Exact pairwise squared distances, summed coordinate by coordinate: no (B, G, N, C) difference tensor, and
+    a third of the memory traffic. a (B, G, C), b (B, N, C) -> (B, G, N)."""
+    d = (a[..., 0, None] - b[:, None, :, 0]).square()
+    for c in range(1, a.shape[-1]):
+        d += (a[..., c, None] - b[:, None, :, c]).square()
+    return d
 
 
-def knn(query, points, k):
+def knn(query, points, k, dist=None):
     """k nearest neighbours (Point-BERT patches, subsec:method_pc_enc).
 
-    Input: query (B, G, 3), points (B, N, 3), k <= N. Return: LongTensor (B, G, k), nearest first
-    (among equidistant points, e.g. duplicates, which one comes first is not specified).
+    Input: query (B, G, 3), points (B, N, 3), k <= N; dist: their `square_distance` if already computed.
+    Return: LongTensor (B, G, k), nearest first (among equidistant points, e.g. duplicates, which one comes
+    first is not specified).
     """
     _check_cloud(query, "query")
     _check_cloud(points)
     if k > points.shape[1]:
         raise ValueError(f"knn: k={k} is larger than the cloud (N={points.shape[1]})")
-    return square_distance(query, points).topk(k, dim=-1, largest=False, sorted=True)[1]
+    d = square_distance(query, points) if dist is None else dist
+    if d.device.type == "cpu":
+        return torch.from_numpy(_smallest_k(d.detach().numpy(), k))
+    return d.topk(k, dim=-1, largest=False, sorted=True)[1]
 
 
-def ball_query(centres, points, radius, nsample):
+def _smallest_k(d, k):
+    """Indices (..., k) of the k smallest entries of each row of d (..., N), smallest first (index order among
+    equal values). On the CPU torch.topk costs about 2.4 us a row of 256; here one value partition per row
+    gives the k-th smallest, a mask its k positions (one boolean index for all rows) and a sort of k orders
+    them: about 3x faster. Rows with ties at the k-th value (more than k at or below it) are argsorted."""
+    N = d.shape[-1]
+    rows = d.reshape(-1, N)
+    below = rows <= np.partition(rows, k - 1, axis=-1)[:, k - 1:k]       # (R, N), at least k per row
+    tied = below.sum(1) != k
+    below[tied] = False                                                   # filled in below
+    out = np.empty((len(rows), k), np.int64)
+    cols = np.broadcast_to(np.arange(N, dtype=np.int16 if N < 2 ** 15 else np.int64), rows.shape)
+    good = ~tied
+    out[good] = cols[below].reshape(-1, k)
+    out[tied] = np.argsort(rows[tied], axis=1, kind="stable")[:, :k]
+    order = np.take_along_axis(rows, out, 1).argsort(1, kind="stable")   # nearest first
+    return np.take_along_axis(out, order, 1).reshape(*d.shape[:-1], k)
+
+
+def ball_query(centres, points, radius, nsample, dist=None):
     """PointNet++ ball query (Qi et al. 2017b): the first `nsample` points (in index order) within `radius`
     of each centre, padded by repeating the first one found. centres (B, G, 3), points (B, N, 3) ->
     LongTensor (B, G, nsample). Centres must be points of the cloud, so each ball holds at least one point.
+    dist: their `square_distance` if already computed.
     """
     N = points.shape[1]
-    inside = square_distance(centres, points) <= radius * radius          # (B, G, N)
+    inside = (square_distance(centres, points) if dist is None else dist) <= radius * radius   # (B, G, N)
     ar = torch.arange(N, device=points.device).expand_as(inside)
     first = torch.where(inside, ar, N)                                     # index if inside, else N
     idx = first.topk(min(nsample, N), dim=-1, largest=False, sorted=True)[0]  # (B, G, min(nsample, N))
@@ -425,9 +453,10 @@ class PointEncoder(nn.Module):
         G, M = min(self.cfg.G, points.shape[1]), self.cfg.M
         centre = farthest_point_sample(points, G)                         # (B, G)
         centres = gather_points(points, centre)                           # (B, G, 3)
-        groups = {"centre": centre, "patch": knn(centres, points, M)}     # (B, G, M)
+        dist = square_distance(centres, points)                           # (B, G, N): kNN and balls share it
+        groups = {"centre": centre, "patch": knn(centres, points, M, dist)}   # (B, G, M)
         if not self.cfg.no_global:
-            groups["ball"] = ball_query(centres, points, self.cfg.sa_radius, self.cfg.sa_nsample)
+            groups["ball"] = ball_query(centres, points, self.cfg.sa_radius, self.cfg.sa_nsample, dist)
         return groups
 
     def frame_tokens(self, points, groups):
@@ -638,58 +667,100 @@ def ddim_step(x_i, x0_pred, abar_i, abar_prev, eta, noise):
     return abar_prev.sqrt() * x0_pred + (1 - abar_prev - sigma ** 2).clamp(min=0).sqrt() * eps_i + sigma * noise
 
 
-def _hungarian(C):
-    """Exact min-cost assignment of a square cost matrix (the O(n^3) shortest augmenting path method with
-    potentials, Kuhn-Munkres / Jonker-Volgenant style). Returns row_of_col (n,): the row matched to each
-    column. The inner scans are vectorised over columns."""
+def _lap(C):
+    """Exact min-cost assignment of a square cost matrix C (n, n), Jonker & Volgenant's LAPJV (1987): column
+    reduction, two passes of augmenting row reduction, then shortest augmenting paths (Dijkstra on reduced
+    costs) for the rows still free. Column prices v only fall in the row reduction and every assigned row sits
+    on a minimum of C[i] - v, so the duals stay feasible and complementary, and the augmentation keeps them so:
+    the result is optimal, not approximate. Returns row_of_col (n,): the row matched to each column.
+    On random costs the row reduction places nearly every row; its steps are one row of C each."""
     n = C.shape[0]
-    u, v = np.zeros(n + 1), np.zeros(n + 1)
-    p = np.zeros(n + 1, dtype=np.int64)                                   # p[j]: row (1-based) on column j
-    way = np.zeros(n + 1, dtype=np.int64)
-    # Jonker-Volgenant's column reduction: v_j = min_i C_ij keeps every reduced cost C_ij - u_i - v_j >= 0, and
-    # each column's cheapest row, where still free, is matched on a tight edge; only the rows left free need
-    # an augmenting path (most of them on random costs)
-    v[1:] = C.min(0)
-    taken = np.zeros(n + 1, dtype=bool)
-    for j, i in enumerate(C.argmin(0) + 1, 1):
-        if not taken[i]:
-            p[j], taken[i] = i, True
-    for i in np.flatnonzero(~taken[1:]) + 1:
-        p[0], j0 = i, 0
-        minv = np.full(n + 1, np.inf)
-        used = np.zeros(n + 1, dtype=bool)
-        while True:
-            used[j0] = True
-            i0 = p[j0]
-            free = ~used[1:]
-            cur = C[i0 - 1] - u[i0] - v[1:]
-            better = free & (cur < minv[1:])
-            minv[1:][better] = cur[better]
-            way[1:][better] = j0
-            cand = np.where(free, minv[1:], np.inf)
-            j1 = int(cand.argmin()) + 1
-            delta = cand[j1 - 1]
-            u[p[used]] += delta
-            v[used] -= delta
-            minv[1:][free] -= delta
-            j0 = j1
-            if p[j0] == 0:
-                break
-        while j0:                                                         # augment along the path
-            j1 = way[j0]
-            p[j0] = p[j1]
-            j0 = j1
-    return p[1:] - 1
+    v = C.min(0)                                                          # column reduction
+    col = [-1] * n                                                        # col[i]: column of row i
+    row = [-1] * n                                                        # row[j]: row on column j
+    for j, i in enumerate(C.argmin(0).tolist()):
+        if col[i] < 0:
+            col[i], row[j] = j, i
+    free = [i for i in range(n) if col[i] < 0]
+    for _ in range(2):
+        free = _row_reduction(C, v, free, col, row)
+    for f in free:
+        _augment(C, v, f, col, row)
+    return np.array(row)
+
+
+def _row_reduction(C, v, free, col, row):
+    """LAPJV's augmenting row reduction (an auction step): each free row takes its cheapest column j1 of C - v,
+    and v[j1] drops by the gap to the second cheapest, so the row holds both; the row it displaces goes next
+    (at once if v fell, else in the list returned, the rows still free)."""
+    k, left = 0, []
+    while k < len(free):
+        i = free[k]
+        k += 1
+        r = C[i] - v
+        j1 = int(r.argmin())
+        u1 = r[j1]
+        r[j1] = np.inf
+        j2 = int(r.argmin())
+        u2 = r[j2]
+        i0 = row[j1]
+        if u1 < u2:
+            v[j1] -= u2 - u1
+        elif i0 >= 0:                                                     # a tie: the second column, if free
+            j1, i0 = j2, row[j2]
+        col[i], row[j1] = j1, i
+        if i0 >= 0:
+            col[i0] = -1
+            if u1 < u2:
+                k -= 1
+                free[k] = i0
+            else:
+                left.append(i0)
+    return left
+
+
+def _augment(C, v, f, col, row):
+    """A shortest augmenting path from the free row f (Dijkstra on the reduced costs C_ij - u_i - v_j >= 0,
+    u_i implied by i's tight column), then the price update that keeps the scanned columns tight, then the
+    flip of the path."""
+    d = C[f] - v                                                          # (n,) path cost to each column
+    pred = np.full(len(d), f)
+    open_ = d.copy()                                                      # d, the scanned columns at inf
+    scanned, dist = [], []
+    while True:
+        j = int(open_.argmin())
+        mu = open_[j]
+        open_[j], d[j] = np.inf, -np.inf                                  # -inf: never relaxed again
+        scanned.append(j)
+        dist.append(mu)
+        i = row[j]
+        if i < 0:
+            break
+        r = C[i] - v
+        r += mu - r[j]                                                    # via the tight edge (i, j)
+        better = r < d
+        open_[better] = d[better] = r[better]
+        pred[better] = i
+    v[scanned[:-1]] += np.array(dist[:-1]) - mu
+    while True:                                                           # flip the path back to f
+        i = pred[j]
+        row[j] = i
+        j, col[i] = col[i], j
+        if i == f:
+            return
 
 
 def ot_pair(x0, x1):
     """The 2-Wasserstein minibatch OT plan pi of the OT-CFM perturbation (Tong et al. 2023): with uniform
     weights and equal batch sizes the exact plan is a permutation. x0 (B, D), x1 (B, D) -> LongTensor p
-    (B,) such that pairing x0[p[k]] with x1[k] minimises sum_k ||x0[p[k]] - x1[k]||^2, exactly."""
+    (B,) such that pairing x0[p[k]] with x1[k] minimises sum_k ||x0[p[k]] - x1[k]||^2, exactly.
+    The cost is -2 x0 x1^T: ||x0_a||^2 and ||x1_k||^2 add the same to every permutation's total."""
     if x0.dim() != 2 or x0.shape != x1.shape:
         raise ValueError(f"ot_pair needs two (B, D) tensors of one shape, got {tuple(x0.shape)}, {tuple(x1.shape)}")
-    C = square_distance(x0[None].double(), x1[None].double())[0]           # (B, B): rows x0, columns x1
-    return torch.from_numpy(_hungarian(C.cpu().numpy())).to(x0.device)
+    C = -2 * x0.detach().double().cpu().numpy() @ x1.detach().double().cpu().numpy().T   # (B, B): rows x0
+    if not np.isfinite(C).all():                                          # no plan to find; the caller's
+        return torch.arange(len(C), device=x0.device)                     # finiteness check reports it
+    return torch.from_numpy(_lap(C)).to(x0.device)
 
 
 def cfm_perturb(z0, z1, t, sigma, eps):
@@ -1201,7 +1272,7 @@ class Point2PoseTracker:
     is one cloud and gives (J, 9), (3,). The first T-1 frames after reset fill the window: their poses
     are the initial history's (reset(pose), or N(0, I) drawn from generator as sample.py --init noise).
     frames: the window T1 <= T; n_points: the N clouds are sampled to (default: the model's N).
-    timed=True adds each stage's seconds to .timings ("fps", "encoder", "denoiser")."""
+    timed=True adds each stage's seconds (`bench_clock`) to .timings ("fps", "encoder", "denoiser")."""
 
     def __init__(self, model, method=None, steps=None, generator=None, batch=1, frames=None, n_points=None, timed=False):
         cfg = model.cfg
@@ -1246,9 +1317,9 @@ class Point2PoseTracker:
 
     def _stage(self, name, t0):
         if self.timed:
-            if next(self.model.parameters()).is_cuda:
-                torch.cuda.synchronize()
-            t = time.perf_counter()
+            dev = next(self.model.parameters()).device
+            _sync(dev)
+            t = bench_clock(dev)()
             self.timings[name] += t - t0
             return t
         return t0
@@ -1290,7 +1361,7 @@ class Point2PoseTracker:
         if self.history is None:                                          # N(0, I), stream by stream
             dev = next(m.parameters()).device
             self.history = Point2Pose._window_noise(m, self.B, T - 1, self.generator, dev).transpose(0, 1).contiguous()
-        t0 = time.perf_counter()
+        t0 = bench_clock(next(m.parameters()).device)()
         P, centre = self._prepare(clouds)                                 # (b, N, 3), (b, 3)
         t0 = self._stage("fps", t0)
         self.clouds = self._push(self.clouds, P, s)

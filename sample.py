@@ -33,7 +33,7 @@ import time
 import torch
 
 import data
-from point2pose import PRESETS, Point2Pose, Point2PoseConfig, Point2PoseTracker, _sync, angular_error, median, mpjpe, time_call
+from point2pose import PRESETS, Point2Pose, Point2PoseConfig, Point2PoseTracker, angular_error, median, mpjpe, time_call
 from point2pose import NONNEGATIVE, POSITIVE, Range
 from train import ArgumentParser, CheckpointError, load_checkpoint, make_dataset, number, probe_dir, resolve_device
 
@@ -503,7 +503,7 @@ def bench_ops(min_time=1.0):
 def bench(model, ds, frames, device, batch=64):
     """One stream (B = 1) through Point2PoseTracker: per frame the raw world-frame cloud in (FPS to N, centring),
     the encoder and I denoiser calls, the pose out; frames per second end to end and milliseconds per stage.
-    Then B windows at once through model.sample."""
+    Then B windows at once through model.sample. Times are `bench_clock`'s: CPU time on the CPU."""
     cfg, T, N = model.cfg, model.cfg.T, model.cfg.N
     model.eval()
     seq = ds.sequence(0)
@@ -520,23 +520,14 @@ def bench(model, ds, frames, device, batch=64):
         g = torch.Generator(device).manual_seed(0)
         tracker = Point2PoseTracker(model, method=method, generator=g, timed=True)
         tracker.reset(pose[:T - 1])  # the initial history: ground truth
-        t_all = 0.0
-        for f in range(F):
-            if f == T - 1 + warm:
-                tracker.timings = dict.fromkeys(tracker.timings, 0.0)
-            t0 = time.perf_counter()
+        for f in range(T - 1 + warm):
             tracker.step(raw[f])
-            _sync(device)
-            if f >= T - 1 + warm:
-                t_all += time.perf_counter() - t0
+        tracker.timings = dict.fromkeys(tracker.timings, 0.0)
+        frames_left = iter(raw[T - 1 + warm:F])
+        t_all = sum(time_call(lambda: tracker.step(next(frames_left)), device, min_time=0, min_runs=n, warmup=0))
         P = torch.randn(batch, T, N, 3, generator=g, device=device) * 0.3
         X = pose[:T - 1].expand(batch, -1, -1, -1).contiguous()
-        model.sample(P, X, method=method, generator=g)
-        _sync(device)
-        t0 = time.perf_counter()
-        model.sample(P, X, method=method, generator=g)
-        _sync(device)
-        tb = time.perf_counter() - t0
+        tb = median(time_call(lambda: model.sample(P, X, method=method, generator=g), device, min_time=0, min_runs=1))
         ms = {k: 1e3 * v / n for k, v in tracker.timings.items()}
         out[method] = {"stream_fps": n / t_all, "ms_per_frame": 1e3 * t_all / n, "fps_ms_per_frame": ms["fps"],
                        "encoder_ms_per_frame": ms["encoder"], "denoiser_ms_per_frame": ms["denoiser"],

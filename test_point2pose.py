@@ -180,6 +180,25 @@ def test_ot_pair_is_optimal_when_one_point_is_nearest_to_every_column():
         best = min(plan_cost(x0, x1, list(q)) for q in itertools.permutations(range(6)))
         assert sorted(p.tolist()) == list(range(6)) and plan_cost(x0, x1, p) == pytest.approx(best, rel=1e-6)
 
+@pytest.mark.parametrize("B", [4, 7, 8])
+def test_ot_pair_is_optimal_on_tied_costs(B):
+    """Corners of the unit cube: many plans share the optimal cost, and rows tie for their cheapest column."""
+    g = torch.Generator().manual_seed(B)
+    perms = np.array(list(itertools.permutations(range(B))))            # (B!, B)
+    for _ in range(5):
+        x0, x1 = torch.randint(0, 2, (B, 3), generator=g).double(), torch.randint(0, 2, (B, 3), generator=g).double()
+        p = ot_pair(x0, x1)
+        C = ((x0[:, None] - x1[None]) ** 2).sum(-1).numpy()             # C[a, k]: x0[a] with x1[k]
+        assert sorted(p.tolist()) == list(range(B))
+        assert C[p.numpy(), np.arange(B)].sum() == C[perms, np.arange(B)].sum(1).min()
+
+
+def test_ot_pair_of_non_finite_points_is_a_permutation():
+    x = torch.randn(5, 4)
+    x[2, 1] = math.nan
+    assert sorted(ot_pair(x, torch.randn(5, 4)).tolist()) == list(range(5))
+
+
 def test_ot_pair_on_64_has_no_improving_two_swap():
     g = torch.Generator().manual_seed(7)
     x0, x1 = torch.randn(64, 72, generator=g, dtype=torch.float64), torch.randn(64, 72, generator=g, dtype=torch.float64)
@@ -838,6 +857,16 @@ def test_dbscan_chain_and_min_samples_counts_the_point_itself():
     pair = np.array([[0, 0, 0], [0.05, 0, 0.0]])
     assert (data.dbscan(pair, eps=0.1, min_samples=2) == 0).all()
     assert (data.dbscan(chain * 2, eps=0.1, min_samples=1) == np.arange(10)).all()  # singletons, in order
+
+
+def test_knn_mean_distance_equals_brute_force_with_outliers_duplicates_and_sparse_parts():
+    rng = np.random.default_rng(3)
+    x = np.concatenate([rng.normal(0, 0.05, (400, 3)), rng.normal(0, 0.5, (150, 3)),   # dense core, sparse halo
+                        rng.uniform(-5, 5, (20, 3)), np.repeat(rng.normal(0, 0.05, (3, 3)), 12, 0)])   # outliers, duplicates
+    for k in (1, 8, 20):
+        d = np.linalg.norm(x[:, None] - x[None], axis=-1)
+        want = np.sort(d, axis=1)[:, 1:k + 1].mean(1)
+        np.testing.assert_allclose(data.knn_mean_distance(x, k), want, rtol=1e-12, atol=1e-15)
 
 
 def test_statistical_outlier_removal_matches_its_definition():

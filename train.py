@@ -36,7 +36,7 @@ import torch
 
 import data
 from point2pose import (FIELD_CHOICES, FIELD_RANGES, MOVIN_PRESETS, NONNEGATIVE, POSITIVE, PRESETS, Point2PoseConfig,
-                        Range, angular_error, build_model, mpjpe)
+                        Range, angular_error, build_model, median, mpjpe, time_call)
 
 FORMAT = "point2pose-v1"  # the checkpoint's "format" entry; sample.py refuses files without it
 
@@ -278,28 +278,16 @@ def random_batch(cfg, B, device, g):
 
 
 def matmul_peak(device, n=2048, reps=5):
-    """GFLOP/s of an n x n x n float32 matmul, the best of reps (2 n^3 FLOPs each)."""
+    """GFLOP/s of an n x n x n float32 matmul, the best of reps (2 n^3 FLOPs each), on `bench_clock`."""
     a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
-    best = math.inf
-    for _ in range(reps + 1):
-        _sync(device)
-        t0 = time.perf_counter()
-        a @ b
-        _sync(device)
-        best = min(best, time.perf_counter() - t0)
-    return 2 * n ** 3 / best / 1e9
-
-
-def _sync(device):
-    if str(device).startswith("cuda"):
-        torch.cuda.synchronize()
+    return 2 * n ** 3 / min(time_call(lambda: a @ b, device, min_time=0, min_runs=reps)) / 1e9
 
 
 def bench(cfg, device, steps, peak_size=2048):
     from torch.utils.flop_counter import FlopCounterMode
     B = cfg.batch_size
     print(f"bench: {model_name(cfg)}, B={B} T={cfg.T} N={cfg.N} J={cfg.J} I={cfg.I}, device {device}, "
-          f"{torch.get_num_threads()} threads")
+          f"{torch.get_num_threads()} threads, {'CPU' if torch.device(device).type == 'cpu' else 'wall'} time")
     g = torch.Generator(device).manual_seed(0)
     torch.manual_seed(0)
     model = build_model(cfg).to(device)
@@ -315,18 +303,8 @@ def bench(cfg, device, steps, peak_size=2048):
     with FlopCounterMode(display=False) as counter:  # forward + backward of one step
         model.loss(points, history, target, generator=g).backward()
     flops = counter.get_total_flops()
-    for _ in range(2):  # warm-up
-        one_step()
-    _sync(device)
-    times = []
-    for k in range(steps):
-        t0 = time.perf_counter()
-        one_step()
-        _sync(device)
-        times.append(time.perf_counter() - t0)
-        print(f"\r  step {k + 1}/{steps}: {times[-1] * 1e3:.1f} ms", end="", flush=True)
-    print()
-    dt = sorted(times)[len(times) // 2]  # median
+    times = time_call(one_step, device, min_time=0, min_runs=steps, warmup=2)
+    dt = median(times)
     peak = matmul_peak(device, peak_size)
     achieved = flops / dt / 1e9
     print(f"bench: {dt * 1e3:.1f} ms/step (median of {steps}), {B / dt:.1f} samples/s, "
