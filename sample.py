@@ -426,7 +426,7 @@ def _peer(name):
     """The optional peer module `name` (scipy, open3d, sklearn, fpsample), or None: --bench-ops only."""
     try:
         return __import__(name)
-    except ImportError:
+    except ImportError:                                            # absent, or a shared library it needs is
         return None
 
 
@@ -479,7 +479,7 @@ def _sor_ckdtree(cKDTree, x, k, std_ratio):
     return d <= d.mean() + std_ratio * d.std(ddof=1)
 
 
-def bench_ops(min_time=1.0):
+def bench_ops(min_time=0.3):
     """Median ms of each hot path and of its library peer where that imports (a missing one: "not installed"),
     on the CPU; ratio = ours / peer. Returns {operation: {case: {...}}}."""
     import numpy as np
@@ -489,7 +489,7 @@ def bench_ops(min_time=1.0):
     for op, case, ours, name, peer in _op_cases(np.random.default_rng(0)):
         t = median(time_call(ours, min_time=min_time)) * 1e3
         tp = None if not peer else median(time_call(peer, min_time=min_time)) * 1e3
-        row = f"{tp:9.2f} {t / tp:7.2f}  {name}" if tp else f"{'-':>9} {'-':>7}  {name.split(' ')[0]}: not installed"
+        row = f"{tp:9.2f} {t / tp:7.2f}  {name}" if tp else f"{'-':>9} {'-':>7}  {name.split(' ')[0]}: not installed (or not importable)"
         print(f"  {op:<28} {case:<24} {t:9.2f} {row}", flush=True)
         out.setdefault(op, {})[case] = {"ours_ms": t, "peer_ms": tp, "ratio": None if tp is None else t / tp, "peer": name}
     return out
