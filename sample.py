@@ -45,7 +45,7 @@ import time
 import torch
 
 import data
-from point2pose import PRESETS, Point2Pose, Point2PoseConfig, Point2PoseTracker, _sync, angular_error, median, mpjpe, time_call
+from point2pose import PRESETS, Point2Pose, Point2PoseConfig, Point2PoseTracker, angular_error, median, mpjpe, time_call
 from point2pose import NONNEGATIVE, POSITIVE, Range
 from train import RUN_FILES, ArgumentParser, CheckpointError, _bool, config_to_dict, fmt_time, load_checkpoint
 from train import make_dataset, number, build_parser as build_train_parser, probe_dir, resolve_config, resolve_device
@@ -744,7 +744,7 @@ def _peer(name):
     """The optional peer module `name` (scipy, open3d, sklearn, fpsample), or None: --bench-ops only."""
     try:
         return __import__(name)
-    except ImportError:
+    except ImportError:                                            # absent, or a shared library it needs is
         return None
 
 
@@ -797,7 +797,7 @@ def _sor_ckdtree(cKDTree, x, k, std_ratio):
     return d <= d.mean() + std_ratio * d.std(ddof=1)
 
 
-def bench_ops(min_time=1.0):
+def bench_ops(min_time=0.3):
     """Median ms of each hot path and of its library peer where that imports (a missing one: "not installed"),
     on the CPU; ratio = ours / peer. Returns {operation: {case: {...}}}."""
     import numpy as np
@@ -807,7 +807,7 @@ def bench_ops(min_time=1.0):
     for op, case, ours, name, peer in _op_cases(np.random.default_rng(0)):
         t = median(time_call(ours, min_time=min_time)) * 1e3
         tp = None if not peer else median(time_call(peer, min_time=min_time)) * 1e3
-        row = f"{tp:9.2f} {t / tp:7.2f}  {name}" if tp else f"{'-':>9} {'-':>7}  {name.split(' ')[0]}: not installed"
+        row = f"{tp:9.2f} {t / tp:7.2f}  {name}" if tp else f"{'-':>9} {'-':>7}  {name.split(' ')[0]}: not installed (or not importable)"
         print(f"  {op:<28} {case:<24} {t:9.2f} {row}", flush=True)
         out.setdefault(op, {})[case] = {"ours_ms": t, "peer_ms": tp, "ratio": None if tp is None else t / tp, "peer": name}
     return out
@@ -821,7 +821,7 @@ def bench_ops(min_time=1.0):
 def bench(model, ds, frames, device, batch=64):
     """One stream (B = 1) through Point2PoseTracker: per frame the raw world-frame cloud in (FPS to N, centring),
     the encoder and I denoiser calls, the pose out; frames per second end to end and milliseconds per stage.
-    Then B windows at once through model.sample."""
+    Then B windows at once through model.sample. Times are `bench_clock`'s: CPU time on the CPU."""
     cfg, T, N = model.cfg, model.cfg.T, model.cfg.N
     model.eval()
     seq = ds.sequence(0)
@@ -838,23 +838,14 @@ def bench(model, ds, frames, device, batch=64):
         g = torch.Generator(device).manual_seed(0)
         tracker = Point2PoseTracker(model, method=method, generator=g, timed=True)
         tracker.reset(pose[:T - 1])  # the initial history: ground truth
-        t_all = 0.0
-        for f in range(F):
-            if f == T - 1 + warm:
-                tracker.timings = dict.fromkeys(tracker.timings, 0.0)
-            t0 = time.perf_counter()
+        for f in range(T - 1 + warm):
             tracker.step(raw[f])
-            _sync(device)
-            if f >= T - 1 + warm:
-                t_all += time.perf_counter() - t0
+        tracker.timings = dict.fromkeys(tracker.timings, 0.0)
+        frames_left = iter(raw[T - 1 + warm:F])
+        t_all = sum(time_call(lambda: tracker.step(next(frames_left)), device, min_time=0, min_runs=n, warmup=0))
         P = torch.randn(batch, T, N, 3, generator=g, device=device) * 0.3
         X = pose[:T - 1].expand(batch, -1, -1, -1).contiguous()
-        model.sample(P, X, method=method, generator=g)
-        _sync(device)
-        t0 = time.perf_counter()
-        model.sample(P, X, method=method, generator=g)
-        _sync(device)
-        tb = time.perf_counter() - t0
+        tb = median(time_call(lambda: model.sample(P, X, method=method, generator=g), device, min_time=0, min_runs=1))
         ms = {k: 1e3 * v / n for k, v in tracker.timings.items()}
         out[method] = {"stream_fps": n / t_all, "ms_per_frame": 1e3 * t_all / n, "fps_ms_per_frame": ms["fps"],
                        "encoder_ms_per_frame": ms["encoder"], "denoiser_ms_per_frame": ms["denoiser"],
