@@ -26,6 +26,7 @@ the checkpoint, which is a plain dict read back with torch.load(..., weights_onl
 import argparse
 import contextlib
 import dataclasses
+import datetime
 import functools
 import json
 import math
@@ -504,7 +505,8 @@ def init_distributed(device, batch_size):
     if device == "cuda":
         device = f"cuda:{int(os.environ['LOCAL_RANK'])}"
         torch.cuda.set_device(device)
-    dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+    # the others may wait at a barrier while rank 0 builds the toy set or validates: minutes, not nccl's default 10
+    dist.init_process_group("nccl" if device.startswith("cuda") else "gloo", timeout=datetime.timedelta(minutes=60))
     return dist.get_rank(), world, device
 
 
