@@ -550,7 +550,7 @@ def train_argv(row, d, seed, state, args):
 
 
 def _launch(argv, log_path):
-    """Start `python train.py ARGV`, its output appended to log_path, in its own session: a Ctrl-C reaches this
+    """Start `python train.py ARGV`, its output appended to log_path, in its own process group: a Ctrl-C reaches this
     process only, which passes one SIGINT on (a second one makes train.py quit without saving)."""
     with open(log_path, "a") as f:
         return subprocess.Popen([sys.executable, TRAIN_PY, *argv], stdout=f, stderr=subprocess.STDOUT,
