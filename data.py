@@ -21,6 +21,7 @@ T frames of a window, N points, J joints, H x W depth-map pixels.
 """
 
 import argparse
+import functools
 import math
 import multiprocessing as mp
 import os
@@ -1254,6 +1255,24 @@ class NpzSequences(WindowDataset):
                     [str(act[s]) if act is not None else "" for s in starts],
                     [int(subj[s]) if subj is not None else -1 for s in starts],
                     [f"seq{int(seq[s])}" for s in starts], parents, T, N, seed, gpc=gpc)
+
+
+@functools.lru_cache(maxsize=8)  # read-only; sample.py --tables and the tests load each set once per process
+def make_dataset(spec, split, T, N, size="default", views=1, root="data_cache", gpc=False):
+    """--dataset toy -> ToyMVPose3D(split): "train", "val" (chooses best.pt), "test" or "novel_sensor".
+    npz:TRAIN.npz,VAL.npz -> NpzSequences: training reads the first file and validates on the second;
+    evaluation (split "test") reads the last file named, so sample.py takes npz:TEST.npz. gpc: sec:supp_gpc
+    on every cloud before FPS."""
+    if spec == "toy":
+        return ToyMVPose3D(split, T=T, N=N, views=views, size=size, root=root, gpc=gpc)
+    if spec.startswith("npz:"):
+        paths = spec[4:].split(",")
+        if split in ("train", "val") and len(paths) != 2:
+            raise SystemExit(f"error: training on npz data needs --dataset npz:TRAIN.npz,VAL.npz, got {spec!r}")
+        if split == "novel_sensor":
+            raise SystemExit("error: the novel_sensor split exists only for the toy data")
+        return NpzSequences({"train": paths[0], "val": paths[-1]}.get(split, paths[-1]), T=T, N=N, gpc=gpc)
+    raise SystemExit(f"error: --dataset must be toy or npz:TRAIN.npz,VAL.npz, got {spec!r}")
 
 
 # -----------------------------------------------------------------------------

@@ -9,8 +9,12 @@ Time conventions (fixed once, as the paper writes them):
   OT-CFM i = 0 is noise, i = I is the pose (t = i / I).
 The paper's baseline MOVIN (Jang et al. 2023) is the last model, class Movin; build_model(cfg) picks either.
 """
+import argparse
+import dataclasses
 import math
 import numbers
+import os
+import pickle
 import time
 from dataclasses import dataclass, field, fields
 
@@ -830,11 +834,22 @@ def angular_error(pred_6d, gt_6d):
     return float(geodesic_angle(pred_6d, gt_6d).mean() * 180 / math.pi)
 
 
+def pose_errors(pred, gt):
+    """Both numbers of the paper's tables for poses (..., J, 9): {"mpjpe": mm, "angular": degrees}."""
+    return {"mpjpe": mpjpe(pred[..., :3], gt[..., :3]), "angular": angular_error(pred[..., 3:], gt[..., 3:])}
+
+
 # ----------------------------------------------------------------------------------------------------
 # The model
 
 class Point2Pose(nn.Module):
     """Point2Pose (sec:method): encode(P, X) -> F_px, denoise(X_noisy, F_px, i) -> X_pred, loss, sample."""
+
+    @staticmethod
+    def from_checkpoint(path, device="cpu"):
+        """The model of a train.py checkpoint, built from its own config (model.cfg): a Point2Pose, or a Movin for
+        a --model movin file. CheckpointError (one line) for a missing, truncated, foreign or mismatched file."""
+        return load_checkpoint(path, device)[0]
 
     def __init__(self, cfg):
         super().__init__()
@@ -1438,6 +1453,239 @@ class Point2PoseTracker:
         return x
 
 # ----------------------------------------------------------------------------------------------------
+# Checkpoints: a plain dict of tensors and containers, written atomically, read with weights_only=True
+
+FORMAT = "point2pose-v1"  # the checkpoint's "format" entry; files without it are refused
+RUN_FILES = ("last.pt", "best.pt", "log.jsonl")  # what train.py writes in --out
+
+
+def _field_default(f):
+    """A dataclass field's default value (its factory's result for a mutable one)."""
+    return f.default_factory() if f.default is dataclasses.MISSING else f.default
+
+
+def config_to_dict(cfg):
+    """dataclasses.asdict with tuples as lists: plain data for the checkpoint and the json."""
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(cfg).items()}
+
+
+def config_from_dict(d):
+    """Rebuild a Point2PoseConfig from a checkpoint's dict; ValueError names the first bad field. A checkpoint
+    written before MOVIN existed is a Point2Pose one: `model` and MOVIN's own fields are the only ones that may
+    be absent (they change nothing in a Point2Pose model)."""
+    fields = {f.name: f for f in dataclasses.fields(Point2PoseConfig)}
+    if d.get("model", "point2pose") == "point2pose":
+        d = {"model": "point2pose", **{k: _field_default(fields[k]) for k in ("z_dim", "beta", "experts")}, **d}
+    for k in d:
+        if k not in fields:
+            raise ValueError(f"checkpoint from another config: unknown field {k!r}")
+    for k in fields:
+        if k not in d:
+            raise ValueError(f"checkpoint from another config: field {k!r} is missing")
+    kw = {}
+    for k, v in d.items():
+        default = _field_default(fields[k])
+        kw[k] = tuple(v) if isinstance(default, tuple) and isinstance(v, (list, tuple)) else v
+    return Point2PoseConfig(**kw)
+
+
+class CheckpointError(Exception):
+    """A checkpoint that cannot be used or written; str(e) is one line for the user."""
+
+
+def save_checkpoint(path, ckpt):
+    """torch.save to path.tmp, then os.replace: a crash never leaves a torn checkpoint. A failed write (a full
+    disk) removes the temporary file, keeps the previous checkpoint and raises CheckpointError."""
+    tmp = path + ".tmp"
+    try:
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        torch.save(ckpt, tmp)
+        os.replace(tmp, path)
+    except (OSError, RuntimeError) as e:  # torch's zip writer reports a full disk as a RuntimeError
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise CheckpointError(f"could not write {path} ({first}); the previous checkpoints are kept") from None
+
+
+def load_checkpoint(path, device="cpu"):
+    """Read a Point2Pose checkpoint and rebuild its model from its own config.
+
+    Returns (model, cfg, ckpt). Raises CheckpointError with one line for a missing, truncated,
+    foreign or mismatched file. torch.load(weights_only=True) only rebuilds tensors and plain
+    containers, so a file crafted to run code when unpickled is refused before anything runs.
+    """
+    if not os.path.isfile(path):
+        raise CheckpointError(f"checkpoint not found: {path}")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise CheckpointError(f"{path}: refused to unpickle (not plain tensors and containers, nothing was run): {first}")
+    except Exception as e:  # a truncated zip, a text file, an empty file...
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise CheckpointError(f"{path}: not a readable torch checkpoint (truncated or corrupt?): {first}")
+    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not a Point2Pose checkpoint (no 'format': '{FORMAT}' entry)")
+    missing = [k for k in ("config", "model", "step") if k not in ckpt]
+    if missing or not isinstance(ckpt["config"], dict) or not isinstance(ckpt["model"], dict):
+        raise CheckpointError(f"{path}: not a Point2Pose checkpoint (missing or malformed {missing or ['config/model']})")
+    try:
+        cfg = config_from_dict(ckpt["config"])
+        model = build_model(cfg)
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{path}: {e}")
+    try:
+        model.load_state_dict(ckpt["model"])
+    except RuntimeError as e:
+        lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+        detail = lines[1] if len(lines) > 1 else lines[0]
+        raise CheckpointError(f"{path}: weights do not match the checkpoint's config: {detail[:300]}")
+    return model.to(device), cfg, ckpt
+
+
+# ----------------------------------------------------------------------------------------------------
+# The command lines' shared parts: config <-> flags, the flags every CLI has, small helpers
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse whose errors are one line, 'error: ...' and exit code 2 (--help shows the usage)."""
+
+    def error(self, message):
+        self.exit(2, f"error: {message}\n")
+
+
+def _bool(s):
+    if s.lower() in ("1", "true", "yes", "on"):
+        return True
+    if s.lower() in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true or false, got {s!r}")
+
+
+def _int_tuple(s):
+    return tuple(int(v) for v in s.split(",") if v.strip() != "")
+
+
+def number(allowed, integer=True):
+    """argparse type= that parses an int (or a float) and refuses values outside `allowed` (a point2pose.Range),
+    so a bad value is one error line before any data loads or any file is written."""
+    def parse(s):
+        try:
+            x = int(s) if integer else float(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {'an integer' if integer else 'a number'}, got {s!r}")
+        if x not in allowed:
+            raise argparse.ArgumentTypeError(f"must be {'an integer' if integer else 'a finite number'} {allowed}, got {s}")
+        return x
+    parse.__name__ = "int" if integer else "float"
+    return parse
+
+
+def add_config_flags(parser):
+    """One flag per field of Point2PoseConfig, generated from the dataclass (no hand-kept list)."""
+    group = parser.add_argument_group("model and optimisation (Point2PoseConfig fields)")
+    for f in dataclasses.fields(Point2PoseConfig):
+        default = _field_default(f)
+        text = f.metadata.get("help", f.name.replace("_", " "))
+        kw = dict(dest=f.name, default=argparse.SUPPRESS, help=f"{text} (default: {default})")
+        if isinstance(default, bool):  # --no-global sets True, --no-global=false sets False
+            kw.update(nargs="?", const=True, type=_bool, metavar="BOOL")
+        elif isinstance(default, tuple):
+            kw.update(type=_int_tuple, metavar="I,J,...")
+            kw["help"] += "; write --parents=-1,0,... since the list starts with '-'"
+        elif f.name in FIELD_RANGES:
+            kw["type"] = number(FIELD_RANGES[f.name], integer=isinstance(default, int))
+        elif default is None:
+            kw["type"] = float if "float" in str(f.type) else int if "int" in str(f.type) else str
+        else:
+            kw["type"] = type(default)
+        if f.name in FIELD_CHOICES:
+            kw["choices"] = FIELD_CHOICES[f.name]
+        group.add_argument("--" + f.name.replace("_", "-"), **kw)
+
+
+def add_machine_flags(p):
+    """--device and --threads, the same in every command line."""
+    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"), help="default: auto (cuda if available)")
+    p.add_argument("--threads", type=number(NONNEGATIVE), default=0,
+                   help="torch CPU threads (default 0: torch's default; 1 helps on a shared CPU)")
+
+
+def add_data_flags(p, training):
+    """--dataset, --data-size and --data-root; for training also --views and --gpc (sample.py reads those from
+    the checkpoint and overrides --gpc with its own BOOL flag)."""
+    if training:
+        p.add_argument("--dataset", default=None, help="toy or npz:TRAIN.npz,VAL.npz (data.NPZ_LAYOUT; default: toy)")
+    else:
+        p.add_argument("--dataset", default=None, help="toy or npz:[TRAIN.npz,]TEST.npz (default: the checkpoint's)")
+    p.add_argument("--data-size", default=None, choices=("tiny", "default", "full"),
+                   help="toy data size (default: " + ("default)" if training else "the checkpoint's)"))
+    p.add_argument("--data-root", default="data_cache", help="cache folder of the toy data (default: data_cache)")
+    if training:
+        p.add_argument("--views", type=number(Range(1, 4)), default=None,
+                       help="toy sensors fused per frame, 1 to 4 (default: 1, as in the paper)")
+        p.add_argument("--gpc", action="store_true", default=None,
+                       help="filter every cloud with GPC (sec:supp_gpc, data.gpc) before FPS, as the paper does for the "
+                            "noisy LiDARHuman26M; recorded in the checkpoint, so sample.py applies it too")
+
+
+def config_parser():
+    """The flags that decide what a run trains: --preset, the data flags and one flag per Point2PoseConfig field.
+    train.py's parser extends it; sample.py --table resolves each row's config and run directory with it."""
+    p = ArgumentParser(add_help=False)
+    p.add_argument("--preset", default="cpu", choices=sorted(PRESETS),
+                   help="cpu (default): the paper plus the additions listed in point2pose.PRESETS, sized for a "
+                        "15-minute CPU run; paper: Point2PoseConfig() as the paper writes it. Flags override it")
+    add_data_flags(p, training=True)
+    add_config_flags(p)
+    return p
+
+
+def explicit_fields(args):
+    """The Point2PoseConfig fields given as flags (unset flags are absent from the parsed args)."""
+    return {f.name: getattr(args, f.name) for f in dataclasses.fields(Point2PoseConfig) if hasattr(args, f.name)}
+
+
+def resolve_config(args):
+    """The config a new run of these flags trains: the preset (MOVIN_PRESETS with --model movin), then the
+    flags given. ValueError for fields that do not fit together."""
+    explicit = explicit_fields(args)
+    presets = MOVIN_PRESETS if explicit.get("model") == "movin" else PRESETS
+    return Point2PoseConfig(**{**presets[args.preset], **explicit})
+
+
+def model_name(cfg):
+    """The name of cfg's model in logs: Point2Pose_cfm, Point2Pose_dm or MOVIN."""
+    return "MOVIN" if cfg.model == "movin" else f"Point2Pose_{cfg.generative}"
+
+
+def resolve_device(name):
+    """--device: auto is cuda where torch sees a GPU, else cpu."""
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("error: --device cuda but torch.cuda.is_available() is False")
+    return name
+
+
+def fmt_time(s):
+    """Seconds as 4m05s, or 1h02m past an hour (progress lines and ETAs)."""
+    s = int(max(s, 0))
+    return f"{s // 3600}h{s // 60 % 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
+
+
+
+def probe_dir(d):
+    """Create directory d if needed, write and remove a probe file; raises OSError where d is not writable."""
+    os.makedirs(d, exist_ok=True)
+    probe = os.path.join(d, f".probe.{os.getpid()}")
+    with open(probe, "w") as f:
+        f.write("probe\n")
+    os.remove(probe)
+
+
+# ----------------------------------------------------------------------------------------------------
 # Timing: the one clock of train.py --bench, sample.py --bench and sample.py --bench-ops
 
 def _sync(device):
@@ -1475,40 +1723,3 @@ def median(xs):
     return sorted(xs)[len(xs) // 2]
 
 
-if __name__ == "__main__":
-    import argparse
-    from torch.utils import benchmark
-    ap = argparse.ArgumentParser(description="Point2Pose model file. --bench times FPS, one denoiser call and "
-                                 "one training step at the paper's setting with torch.utils.benchmark.")
-    ap.add_argument("--bench", action="store_true", help="run the micro-benchmarks")
-    ap.add_argument("--threads", type=int, default=0, help="torch threads (default: torch's)")
-    args = ap.parse_args()
-    if not args.bench:
-        ap.print_help()
-        raise SystemExit(0)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-
-    def timeit(label, stmt, **env):
-        t = benchmark.Timer(stmt, globals=env, num_threads=torch.get_num_threads()).blocked_autorange(min_run_time=2.0)
-        print(f"{label:<58} {t.median * 1e3:8.3f} ms (median of {len(t.times)} blocks)")
-
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
-    g = torch.Generator().manual_seed(0)
-    timeit("FPS 128 clouds x 256 points -> 32", "fps(p, 32)", fps=farthest_point_sample, p=torch.rand(128, 256, 3, generator=g))
-    timeit("FPS 1 cloud x 10,000 points -> 256", "fps(p, 256)", fps=farthest_point_sample, p=torch.rand(1, 10000, 3, generator=g))
-    cfg = Point2PoseConfig()
-    model = Point2Pose(cfg)
-    P, H, X = torch.randn(32, 4, 256, 3, generator=g) * 0.3, torch.randn(32, 3, 24, 9, generator=g) * 0.2, torch.randn(32, 24, 9, generator=g) * 0.2
-    with torch.inference_mode():
-        f1, a1, x1 = model.encode(P[:1], H[:1]), model.anchor(H[:1]), X[:1]   # the configured skip, if any
-        timeit("one denoiser call (J and R), B = 1", "m.denoise(x, f, 5, a)", m=model, x=x1, f=f1, a=a1)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr)
-
-    def step(generative):
-        model.cfg.generative = generative
-        opt.zero_grad(set_to_none=True)
-        model.loss(P, H, X, generator=g).backward()
-        opt.step()
-    for gen in ("cfm", "dm"):
-        timeit(f"training step B=32 T=4 N=256 J=24, fwd + bwd + AdamW ({gen})", "step(gen)", step=step, gen=gen)

@@ -45,10 +45,10 @@ import time
 import torch
 
 import data
-from point2pose import PRESETS, Point2Pose, Point2PoseConfig, Point2PoseTracker, angular_error, median, mpjpe, time_call
-from point2pose import NONNEGATIVE, POSITIVE, Range
-from train import RUN_FILES, ArgumentParser, CheckpointError, _bool, config_to_dict, fmt_time, load_checkpoint
-from train import make_dataset, number, build_parser as build_train_parser, probe_dir, resolve_config, resolve_device
+from point2pose import (NONNEGATIVE, POSITIVE, PRESETS, RUN_FILES, ArgumentParser, CheckpointError, Point2Pose,
+                        Point2PoseConfig, Point2PoseTracker, Range, _bool, add_data_flags, add_machine_flags,
+                        config_parser, config_to_dict, fmt_time, load_checkpoint, median, mpjpe, number, pose_errors,
+                        probe_dir, resolve_config, resolve_device, time_call)
 
 NAMES = {"dm": "Point2Pose_DM", "cfm": "Point2Pose_OT-CFM", "movin": "MOVIN"}
 
@@ -85,7 +85,7 @@ def test_set(args, run, T, N, split="test"):
     """A split of the checkpoint's data ("test", or the toy's "novel_sensor"), unless --dataset / --data-size say
     otherwise; a malformed npz or sequences shorter than T is one line."""
     try:
-        return make_dataset(args.dataset or run.get("dataset", "toy"), split, T, N,
+        return data.make_dataset(args.dataset or run.get("dataset", "toy"), split, T, N,
                             size=args.data_size or run.get("data_size", "default"), views=run.get("views", 1),
                             root=args.data_root, gpc=run.get("gpc", False) if args.gpc is None else args.gpc)
     except ValueError as e:
@@ -228,19 +228,15 @@ def evaluate(model, seqs, history="gt", init="gt", T1=None, steps=None, method=N
     return res
 
 
-def metrics(p, gt):
-    return {"mpjpe": mpjpe(p[..., :3], gt[..., :3]), "angular": angular_error(p[..., 3:], gt[..., 3:])}
-
-
 def summarize(res, seqs, history):
     """Overall and per-action numbers for the model and both baselines; for ar, the drift of each sequence."""
     gt, seq = res["gt"], res["seq"]
     out = {"frames": len(gt), "sequences": len(seq.unique()),
-           "overall": {m: metrics(res[m], gt) for m in ("pred", "repeat_last", "const_vel")}, "per_action": {}}
+           "overall": {m: pose_errors(res[m], gt) for m in ("pred", "repeat_last", "const_vel")}, "per_action": {}}
     actions = [seqs[i]["action"] for i in seq.tolist()]
     for a in sorted(set(actions)):
         mask = torch.tensor([x == a for x in actions])
-        out["per_action"][a] = {m: metrics(res[m][mask], gt[mask]) for m in ("pred", "repeat_last", "const_vel")}
+        out["per_action"][a] = {m: pose_errors(res[m][mask], gt[mask]) for m in ("pred", "repeat_last", "const_vel")}
     if history == "ar":  # the mean over the first 30 and the last 30 predicted frames of each sequence
         first, last = [], []
         e = frame_errors(res["pred"], gt)
@@ -324,7 +320,7 @@ def subset_metrics(res, seqs, keep):
     if not mask.any():
         return None
     return {"frames": int(mask.sum()), "sequences": len(res["seq"][mask].unique()),
-            **{m: metrics(res[m][mask], res["gt"][mask]) for m in ("pred", "repeat_last", "const_vel")}}
+            **{m: pose_errors(res[m][mask], res["gt"][mask]) for m in ("pred", "repeat_last", "const_vel")}}
 
 
 def generalisation(ev, history="gt", T1=None):
@@ -489,33 +485,46 @@ def config_slug(cfg, run):
                 if (v := getattr(cfg, f.name)) != getattr(base, f.name)]
     cpu, paper = diff(Point2PoseConfig(**PRESETS["cpu"])), diff(Point2PoseConfig())
     parts = cpu if len(cpu) <= len(paper) + 1 else ["preset-paper"] + paper
-    parts += [f"{k.replace('_', '-')}-{v}" for k, v in run.items() if v != {"dataset": "toy", "data_size": "default",
-                                                                           "views": 1}[k]]
+    parts += [k.replace("_", "-") + ("" if v is True else f"-{v}") for k, v in run.items() if v != RUN_DEFAULTS[k]]
     return "_".join(re.sub(r"[^A-Za-z0-9.,+=-]", "+", p) for p in parts) or "ours"  # one path component
 
 
+RUN_DEFAULTS = {"dataset": "toy", "data_size": "default", "views": 1, "gpc": False}  # train.py's data options
+
+
 def resolve_row(flags):
-    """(config, data options) of a new `train.py FLAGS` run, as its --dry-run resolves them; bad flags are
-    train.py's one-line error."""
+    """(config, data options) of a new `train.py FLAGS` run, as its --dry-run resolves them (config_parser is
+    the part of train.py's parser that decides them), and the flags left for train.py alone (--eval-every)."""
     given = [f for f in flags if f.split("=")[0] in SET_BY_TABLE]
     if given:
         die(f"--train-flags: {given[0]} is set by the table (its run directory, seed and resources)")
-    a = build_train_parser().parse_args(flags)
+    a, rest = config_parser().parse_known_args(flags)
     try:
         cfg = resolve_config(a)
     except ValueError as e:
         die(f"train.py {' '.join(flags)}: {e}")
-    return cfg, {"dataset": a.dataset or "toy", "data_size": a.data_size or "default", "views": a.views or 1}
+    return cfg, {k: getattr(a, k) or v for k, v in RUN_DEFAULTS.items()}, rest
+
+
+def check_train_flags(flags):
+    """Flags that only train.py knows are checked by its own --dry-run, so that a typo is one line now and not a
+    failed run later."""
+    p = subprocess.run([sys.executable, TRAIN_PY, "--dry-run", *flags], capture_output=True, text=True)
+    if p.returncode:
+        die(f"--train-flags: train.py says {(p.stderr.strip().splitlines() or ['exit ' + str(p.returncode)])[-1]}")
 
 
 def table_rows(kind, args):
     """The rows of table `kind` as dicts (label, flags, cfg, slug), and the slug of Ours."""
     extra = shlex.split(args.train_flags or "")
+    cfg, run, rest = resolve_row(extra)
+    if rest:
+        check_train_flags(extra)
     rows = []
     for label, flags in TABLES[kind][1]:
-        cfg, run = resolve_row(flags + extra)
-        rows.append({"label": label, "flags": flags + extra, "cfg": cfg, "slug": config_slug(cfg, run)})
-    return rows, config_slug(*resolve_row(extra))
+        row_cfg, row_run, _ = resolve_row(flags + extra)
+        rows.append({"label": label, "flags": flags + extra, "cfg": row_cfg, "slug": config_slug(row_cfg, row_run)})
+    return rows, config_slug(cfg, run)
 
 
 def _log_done(path):
@@ -950,11 +959,8 @@ def build_parser():
     p.add_argument("--method", default=None, choices=("dm", "cfm"),
                    help="sampler: must be the checkpoint's generative process (default: the checkpoint's)")
     p.add_argument("--seed", type=number(NONNEGATIVE), default=0, help="seeds the sampling noise, --init noise and --noise (default: 0)")
-    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
-    p.add_argument("--threads", type=number(NONNEGATIVE), default=0, help="torch CPU threads (default 0: torch's default; 1 helps on a shared CPU)")
-    p.add_argument("--dataset", default=None, help="toy or npz:[TRAIN.npz,]TEST.npz (default: the checkpoint's)")
-    p.add_argument("--data-size", default=None, choices=("tiny", "default", "full"), help="default: the checkpoint's")
-    p.add_argument("--data-root", default="data_cache")
+    add_machine_flags(p)
+    add_data_flags(p, training=False)
     p.add_argument("--gpc", type=_bool, nargs="?", const=True, default=None, metavar="BOOL",
                    help="filter the test clouds with GPC (sec:supp_gpc) before FPS (default: as the checkpoint trained)")
     p.add_argument("--no-generalisation", action="store_true",

@@ -1218,10 +1218,10 @@ def test_config_flags_parse_by_type():
 def test_end_to_end(trained, data_root, tmp_path, capsys):
     for name in ("last.pt", "best.pt"):
         ckpt = torch.load(trained / name, weights_only=True)
-        assert ckpt["format"] == train.FORMAT and ckpt["step"] == 4 and ckpt["epoch"] == 2
+        assert ckpt["format"] == point2pose.FORMAT and ckpt["step"] == 4 and ckpt["epoch"] == 2
         assert {"config", "model", "optimizer", "metrics", "rng", "run"} <= set(ckpt)
         assert isinstance(ckpt["config"]["parents"], list) and ckpt["config"]["N"] == 64
-        assert train.config_from_dict(ckpt["config"]).parents == point2pose.SMPL_PARENTS
+        assert point2pose.config_from_dict(ckpt["config"]).parents == point2pose.SMPL_PARENTS
         assert all(isinstance(v, (int, float)) for v in ckpt["metrics"].values())
     assert not list(trained.glob("*.tmp"))
     png, js, gif = tmp_path / "pred.png", tmp_path / "m.json", tmp_path / "seq.gif"
@@ -1264,7 +1264,7 @@ def test_autoregressive_and_options(trained, data_root, capsys):
     assert d["first30_mpjpe"] > 0 and d["ratio"] > 0
     # ar baselines start from the same initial frames: repeat-last stays at frame T-2
     res = sample.evaluate(sample._load(str(trained / "best.pt"), "cpu")[0],
-                          sample.load_sequences(train.make_dataset("toy", "test", 4, 64, size="tiny", root=data_root)),
+                          sample.load_sequences(data.make_dataset("toy", "test", 4, 64, size="tiny", root=data_root)),
                           history="ar", steps=1)
     assert torch.equal(res["repeat_last"][0], res["repeat_last"][8])
     assert torch.allclose(res["const_vel"][2] - res["const_vel"][1], res["const_vel"][1] - res["const_vel"][0], atol=1e-5)
@@ -1428,7 +1428,7 @@ def test_bad_checkpoints(trained, tmp_path, capsys, data_root):
     assert "do not match" in refused(tmp_path / "mismatch.pt", capsys, data_root)
 
     marker = tmp_path / "pwned"
-    torch.save({"format": train.FORMAT, "config": Evil(marker)}, tmp_path / "evil.pt")
+    torch.save({"format": point2pose.FORMAT, "config": Evil(marker)}, tmp_path / "evil.pt")
     with open(tmp_path / "evil.pkl", "wb") as f:
         pickle.dump(Evil(marker), f)
     for name in ("evil.pt", "evil.pkl"):
@@ -1759,13 +1759,13 @@ def test_movin_prior_samples_differ_by_seed_and_repeat_for_the_same_seed():
 
 
 def test_a_checkpoint_without_the_model_field_loads_as_point2pose():
-    d = train.config_to_dict(Point2PoseConfig(**SMALL))
+    d = point2pose.config_to_dict(Point2PoseConfig(**SMALL))
     old = {k: v for k, v in d.items() if k not in ("model", "z_dim", "beta", "experts")}   # before MOVIN existed
-    assert train.config_from_dict(old) == Point2PoseConfig(**SMALL)
+    assert point2pose.config_from_dict(old) == Point2PoseConfig(**SMALL)
     with pytest.raises(ValueError, match="'z_dim' is missing"):                # a MOVIN checkpoint needs its own
-        train.config_from_dict({k: v for k, v in {**d, "model": "movin"}.items() if k != "z_dim"})
+        point2pose.config_from_dict({k: v for k, v in {**d, "model": "movin"}.items() if k != "z_dim"})
     with pytest.raises(ValueError, match="'sigma' is missing"):
-        train.config_from_dict({k: v for k, v in d.items() if k != "sigma"})
+        point2pose.config_from_dict({k: v for k, v in d.items() if k != "sigma"})
 
 
 @pytest.fixture(scope="module")
@@ -1780,7 +1780,7 @@ def test_movin_trains_at_a_constant_rate_and_round_trips_through_sample_py(movin
     assert ckpt["config"]["model"] == "movin" and ckpt["config"]["lr"] == 1e-4
     with open(movin_trained / "log.jsonl") as f:
         assert {r["lr"] for r in map(json.loads, f) if "lr" in r} == {1e-4}   # no schedule
-    model, cfg, _ = train.load_checkpoint(str(movin_trained / "best.pt"))
+    model, cfg, _ = point2pose.load_checkpoint(str(movin_trained / "best.pt"))
     assert isinstance(model, point2pose.Movin) and cfg.z_dim == 8
     argv = ["--ckpt", str(movin_trained / "best.pt"), "--data-root", data_root, "--max-seqs", "1", "--no-generalisation"]
     for extra in ([], ["--history", "ar"], ["--history", "ar", "--init", "noise"]):
@@ -1805,7 +1805,7 @@ def test_tables_with_a_baseline_checkpoint_have_a_movin_row_where_the_paper_has_
 # --- sample.py --table K: a run directory per row and seed, cached evaluations, seeds as mean and range --------
 
 def slug(*flags):
-    return sample.config_slug(*sample.resolve_row(list(flags)))
+    return sample.config_slug(*sample.resolve_row(list(flags))[:2])
 
 
 def test_a_run_directory_is_named_by_the_fields_that_differ_from_the_cpu_or_the_paper_preset():
@@ -1821,7 +1821,7 @@ def test_rows_that_resolve_to_the_same_config_share_one_run_directory():
     plan = sample.table_plan(list(sample.TABLES), args)
     by_dir = {}
     for p in plan:
-        by_dir.setdefault(p["dir"], []).append(train.config_to_dict(p["row"]["cfg"]))
+        by_dir.setdefault(p["dir"], []).append(point2pose.config_to_dict(p["row"]["cfg"]))
     assert all(all(c == cs[0] for c in cs) for cs in by_dir.values())             # one config per directory
     assert len({json.dumps(cs[0], sort_keys=True) for cs in by_dir.values()}) == len(by_dir)  # one directory per config
     ours = [p["row"]["label"] for p in plan if p["dir"] == os.path.join("R", "ours_s3")]

@@ -27,7 +27,6 @@ import argparse
 import contextlib
 import dataclasses
 import datetime
-import functools
 import json
 import math
 import os
@@ -40,190 +39,14 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 
 import data
-from point2pose import (FIELD_CHOICES, FIELD_RANGES, MOVIN_PRESETS, NONNEGATIVE, POSITIVE, PRESETS, Point2PoseConfig,
-                        Range, angular_error, build_model, median, mpjpe, time_call, to_device)
-
-FORMAT = "point2pose-v1"  # the checkpoint's "format" entry; sample.py refuses files without it
-
-# -----------------------------------------------------------------------------
-# config <-> flags <-> plain dict
-
-
-def _field_default(f):
-    return f.default_factory() if f.default is dataclasses.MISSING else f.default
-
-
-def _bool(s):
-    if s.lower() in ("1", "true", "yes", "on"):
-        return True
-    if s.lower() in ("0", "false", "no", "off"):
-        return False
-    raise argparse.ArgumentTypeError(f"expected true or false, got {s!r}")
-
-
-def _int_tuple(s):
-    return tuple(int(v) for v in s.split(",") if v.strip() != "")
-
-
-def number(allowed, integer=True):
-    """argparse type= that parses an int (or a float) and refuses values outside `allowed` (a point2pose.Range),
-    so a bad value is one error line before any data loads or any file is written."""
-    def parse(s):
-        try:
-            x = int(s) if integer else float(s)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected {'an integer' if integer else 'a number'}, got {s!r}")
-        if x not in allowed:
-            raise argparse.ArgumentTypeError(f"must be {'an integer' if integer else 'a finite number'} {allowed}, got {s}")
-        return x
-    parse.__name__ = "int" if integer else "float"
-    return parse
-
-
-class ArgumentParser(argparse.ArgumentParser):
-    """argparse whose errors are one line, 'error: ...' and exit code 2 (--help shows the usage)."""
-
-    def error(self, message):
-        self.exit(2, f"error: {message}\n")
-
-
-def add_config_flags(parser):
-    """One flag per field of Point2PoseConfig, generated from the dataclass (no hand-kept list)."""
-    group = parser.add_argument_group("model and optimisation (Point2PoseConfig fields)")
-    for f in dataclasses.fields(Point2PoseConfig):
-        default = _field_default(f)
-        text = f.metadata.get("help", f.name.replace("_", " "))
-        kw = dict(dest=f.name, default=argparse.SUPPRESS, help=f"{text} (default: {default})")
-        if isinstance(default, bool):  # --no-global sets True, --no-global=false sets False
-            kw.update(nargs="?", const=True, type=_bool, metavar="BOOL")
-        elif isinstance(default, tuple):
-            kw.update(type=_int_tuple, metavar="I,J,...")
-            kw["help"] += "; write --parents=-1,0,... since the list starts with '-'"
-        elif f.name in FIELD_RANGES:
-            kw["type"] = number(FIELD_RANGES[f.name], integer=isinstance(default, int))
-        elif default is None:
-            kw["type"] = float if "float" in str(f.type) else int if "int" in str(f.type) else str
-        else:
-            kw["type"] = type(default)
-        if f.name in FIELD_CHOICES:
-            kw["choices"] = FIELD_CHOICES[f.name]
-        group.add_argument("--" + f.name.replace("_", "-"), **kw)
-
-
-def config_to_dict(cfg):
-    """dataclasses.asdict with tuples as lists: plain data for the checkpoint and the json."""
-    return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(cfg).items()}
-
-
-def config_from_dict(d):
-    """Rebuild a Point2PoseConfig from a checkpoint's dict; ValueError names the first bad field. A checkpoint
-    written before MOVIN existed is a Point2Pose one: `model` and MOVIN's own fields are the only ones that may
-    be absent (they change nothing in a Point2Pose model)."""
-    fields = {f.name: f for f in dataclasses.fields(Point2PoseConfig)}
-    if d.get("model", "point2pose") == "point2pose":
-        d = {"model": "point2pose", **{k: _field_default(fields[k]) for k in ("z_dim", "beta", "experts")}, **d}
-    for k in d:
-        if k not in fields:
-            raise ValueError(f"checkpoint from another config: unknown field {k!r}")
-    for k in fields:
-        if k not in d:
-            raise ValueError(f"checkpoint from another config: field {k!r} is missing")
-    kw = {}
-    for k, v in d.items():
-        default = _field_default(fields[k])
-        kw[k] = tuple(v) if isinstance(default, tuple) and isinstance(v, (list, tuple)) else v
-    return Point2PoseConfig(**kw)
-
-
-def model_name(cfg):
-    """The name of cfg's model in logs: Point2Pose_cfm, Point2Pose_dm or MOVIN."""
-    return "MOVIN" if cfg.model == "movin" else f"Point2Pose_{cfg.generative}"
-
-
-def format_config(cfg):
-    return "\n".join(f"  {k} = {v}" for k, v in dataclasses.asdict(cfg).items())
-
-
-# -----------------------------------------------------------------------------
-# checkpoints: a plain dict, written atomically, read with weights_only=True
-
-
-class CheckpointError(Exception):
-    """A checkpoint that cannot be used or written; str(e) is one line for the user."""
-
-
-def save_checkpoint(path, ckpt):
-    """torch.save to path.tmp, then os.replace: a crash never leaves a torn checkpoint. A failed write (a full
-    disk) removes the temporary file, keeps the previous checkpoint and raises CheckpointError."""
-    tmp = path + ".tmp"
-    try:
-        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-        torch.save(ckpt, tmp)
-        os.replace(tmp, path)
-    except (OSError, RuntimeError) as e:  # torch's zip writer reports a full disk as a RuntimeError
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
-        raise CheckpointError(f"could not write {path} ({first}); the previous checkpoints are kept") from None
-
-
-def load_checkpoint(path, device="cpu"):
-    """Read a Point2Pose checkpoint and rebuild its model from its own config.
-
-    Returns (model, cfg, ckpt). Raises CheckpointError with one line for a missing, truncated,
-    foreign or mismatched file. torch.load(weights_only=True) only rebuilds tensors and plain
-    containers, so a file crafted to run code when unpickled is refused before anything runs.
-    """
-    import pickle
-    if not os.path.isfile(path):
-        raise CheckpointError(f"checkpoint not found: {path}")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as e:
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise CheckpointError(f"{path}: refused to unpickle (not plain tensors and containers, nothing was run): {first}")
-    except Exception as e:  # a truncated zip, a text file, an empty file...
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise CheckpointError(f"{path}: not a readable torch checkpoint (truncated or corrupt?): {first}")
-    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
-        raise CheckpointError(f"{path}: not a Point2Pose checkpoint (no 'format': '{FORMAT}' entry)")
-    missing = [k for k in ("config", "model", "step") if k not in ckpt]
-    if missing or not isinstance(ckpt["config"], dict) or not isinstance(ckpt["model"], dict):
-        raise CheckpointError(f"{path}: not a Point2Pose checkpoint (missing or malformed {missing or ['config/model']})")
-    try:
-        cfg = config_from_dict(ckpt["config"])
-        model = build_model(cfg)
-    except (TypeError, ValueError) as e:
-        raise CheckpointError(f"{path}: {e}")
-    try:
-        model.load_state_dict(ckpt["model"])
-    except RuntimeError as e:
-        lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
-        detail = lines[1] if len(lines) > 1 else lines[0]
-        raise CheckpointError(f"{path}: weights do not match the checkpoint's config: {detail[:300]}")
-    return model.to(device), cfg, ckpt
+from point2pose import (FORMAT, POSITIVE, NONNEGATIVE, RUN_FILES, ArgumentParser, CheckpointError,
+                        add_machine_flags, build_model, config_parser, config_to_dict, explicit_fields, fmt_time,
+                        load_checkpoint, median, model_name, mpjpe, number, pose_errors, probe_dir, resolve_config,
+                        resolve_device, save_checkpoint, time_call, to_device)
 
 
 # -----------------------------------------------------------------------------
 # data: in memory, batched by indexing with a seeded permutation (no DataLoader workers)
-
-
-@functools.lru_cache(maxsize=8)  # read-only; sample.py --tables and the tests load each set once per process
-def make_dataset(spec, split, T, N, size="default", views=1, root="data_cache", gpc=False):
-    """--dataset toy -> ToyMVPose3D(split): "train", "val" (chooses best.pt), "test" or "novel_sensor".
-    npz:TRAIN.npz,VAL.npz -> NpzSequences: training reads the first file and validates on the second;
-    evaluation (split "test") reads the last file named, so sample.py takes npz:TEST.npz. gpc: sec:supp_gpc
-    on every cloud before FPS."""
-    if spec == "toy":
-        return data.ToyMVPose3D(split, T=T, N=N, views=views, size=size, root=root, gpc=gpc)
-    if spec.startswith("npz:"):
-        paths = spec[4:].split(",")
-        if split in ("train", "val") and len(paths) != 2:
-            raise SystemExit(f"error: training on npz data needs --dataset npz:TRAIN.npz,VAL.npz, got {spec!r}")
-        if split == "novel_sensor":
-            raise SystemExit("error: the novel_sensor split exists only for the toy data")
-        return data.NpzSequences({"train": paths[0], "val": paths[-1]}.get(split, paths[-1]), T=T, N=N, gpc=gpc)
-    raise SystemExit(f"error: --dataset must be toy or npz:TRAIN.npz,VAL.npz, got {spec!r}")
 
 
 def get_batch(ds, idx, device):
@@ -234,33 +57,20 @@ def get_batch(ds, idx, device):
             for k in ("points", "history", "target")}
 
 
-def resolve_device(name):
-    if name == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if name == "cuda" and not torch.cuda.is_available():
-        raise SystemExit("error: --device cuda but torch.cuda.is_available() is False")
-    return name
-
-
-def fmt_time(s):
-    s = int(max(s, 0))
-    return f"{s // 3600}h{s // 60 % 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
-
-
 # -----------------------------------------------------------------------------
 # validation on the "val" split (its own subjects), ground-truth history
 
 
 @torch.no_grad()
 def validate(model, val, seed, chunk=64):
-    """MPJPE (mm) and angular error (deg) of model.sample on the fixed validation windows."""
+    """pose_errors (MPJPE in mm, angular error in degrees) of model.sample on the fixed validation windows."""
     model.eval()
     g = torch.Generator(val["points"].device).manual_seed(seed)
     preds = [model.sample(val["points"][s:s + chunk], val["history"][s:s + chunk], generator=g)
              for s in range(0, len(val["points"]), chunk)]
     model.train()
     pred, gt = torch.cat(preds), val["target"]  # (V, J, 9)
-    return mpjpe(pred[..., :3], gt[..., :3]), angular_error(pred[..., 3:], gt[..., 3:])
+    return pose_errors(pred, gt)
 
 
 def baselines(val):
@@ -331,18 +141,6 @@ def bench(cfg, device, steps, peak_size=2048):
 # -----------------------------------------------------------------------------
 # the run's directory: checked before the data loads, never replaced by accident
 
-RUN_FILES = ("last.pt", "best.pt", "log.jsonl")
-
-
-def probe_dir(d):
-    """Create directory d if needed, write and remove a probe file; raises OSError where d is not writable."""
-    os.makedirs(d, exist_ok=True)
-    probe = os.path.join(d, f".probe.{os.getpid()}")
-    with open(probe, "w") as f:
-        f.write("probe\n")
-    os.remove(probe)
-
-
 def check_out(out, resume, overwrite):
     """--out must be a writable directory, and one that holds a run (RUN_FILES) needs --resume or --overwrite."""
     if os.path.exists(out) and not os.path.isdir(out):
@@ -399,43 +197,18 @@ def skeleton_from_data(cfg, datasets, fixed):
 # training
 
 
-def explicit_fields(args):
-    """The Point2PoseConfig fields given as flags (unset flags are absent from the parsed args)."""
-    return {f.name: getattr(args, f.name) for f in dataclasses.fields(Point2PoseConfig) if hasattr(args, f.name)}
-
-
-def resolve_config(args):
-    """The config a new run of these flags trains: the preset (MOVIN_PRESETS with --model movin), then the
-    flags given. ValueError for fields that do not fit together."""
-    explicit = explicit_fields(args)
-    presets = MOVIN_PRESETS if explicit.get("model") == "movin" else PRESETS
-    return Point2PoseConfig(**{**presets[args.preset], **explicit})
-
-
 def build_parser():
-    p = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", default="cpu", choices=sorted(PRESETS),
-                   help="cpu (default): the paper plus the additions listed in point2pose.PRESETS, sized for a "
-                        "15-minute CPU run; paper: Point2PoseConfig() as the paper writes it. Flags override it")
+    """config_parser's flags (preset, data, config fields), the machine's, and the run's own."""
+    p = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter, parents=[config_parser()])
+    add_machine_flags(p)
     p.add_argument("--dry-run", action="store_true", help="print the resolved config and exit without loading data")
     p.add_argument("--out", default="out", help="directory for last.pt, best.pt and log.jsonl (default: out)")
-    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"), help="default: auto (cuda if available)")
-    p.add_argument("--threads", type=number(NONNEGATIVE), default=0,
-                   help="torch CPU threads (default 0: torch's default; 1 helps on a shared CPU)")
     p.add_argument("--seed", type=number(NONNEGATIVE), default=None,
                    help="seeds the weights, the data order and the noise (default: 0)")
     p.add_argument("--resume", action="store_true",
                    help="continue OUT/last.pt exactly (its config, data and RNG states); flags given override its config")
     p.add_argument("--overwrite", action="store_true",
                    help="replace the run in OUT (without it, an OUT holding last.pt, best.pt or log.jsonl is refused)")
-    p.add_argument("--dataset", default=None, help="toy or npz:TRAIN.npz,VAL.npz (data.NPZ_LAYOUT; default: toy)")
-    p.add_argument("--data-size", default=None, choices=("tiny", "default", "full"), help="toy data size (default: default)")
-    p.add_argument("--views", type=number(Range(1, 4)), default=None,
-                   help="toy sensors fused per frame, 1 to 4 (default: 1, as in the paper)")
-    p.add_argument("--data-root", default="data_cache", help="cache folder of the toy data (default: data_cache)")
-    p.add_argument("--gpc", action="store_true", default=None,
-                   help="filter every cloud with GPC (sec:supp_gpc, data.gpc) before FPS, as the paper does for the "
-                        "noisy LiDARHuman26M; recorded in the checkpoint, so sample.py applies it too")
     p.add_argument("--eval-every", type=number(POSITIVE), default=200,
                    help="steps between validation lines and checkpoints (default: 200)")
     p.add_argument("--val-windows", type=number(POSITIVE), default=256, help="windows of the val split in each validation (default: 256)")
@@ -446,7 +219,6 @@ def build_parser():
     p.add_argument("--bench-steps", type=number(POSITIVE), default=10, help="timed steps of --bench (default: 10)")
     p.add_argument("--peak-size", type=number(POSITIVE), default=2048,
                    help="n of the n^3 matmul that measures --bench's peak (default: 2048)")
-    add_config_flags(p)
     return p
 
 
@@ -518,8 +290,8 @@ def load_data(s, explicit, ckpt):
     if s.rank > 0:
         barrier(s)
     try:  # a malformed npz, or sequences shorter than T: one line, nothing written
-        s.train_ds = make_dataset(s.run["dataset"], "train", s.cfg.T, s.cfg.N, **kw)
-        val_ds = make_dataset(s.run["dataset"], "val", s.cfg.T, s.cfg.N, **kw)
+        s.train_ds = data.make_dataset(s.run["dataset"], "train", s.cfg.T, s.cfg.N, **kw)
+        val_ds = data.make_dataset(s.run["dataset"], "val", s.cfg.T, s.cfg.N, **kw)
     except ValueError as e:
         raise SystemExit(f"error: {e}")
     if s.rank == 0:
@@ -617,7 +389,8 @@ def evaluate(s):
     both while the others wait at a barrier."""
     if s.rank == 0:
         t_val, ref = time.time(), s.ref
-        val_mpjpe, val_ang = validate(s.model, s.val, seed=s.run["seed"] + 1)
+        e = validate(s.model, s.val, seed=s.run["seed"] + 1)
+        val_mpjpe, val_ang = e["mpjpe"], e["angular"]
         s.metrics.update(val_mpjpe=val_mpjpe, val_angular=val_ang, val_step=s.step, **ref)
         better = val_mpjpe < s.metrics["best_val_mpjpe"]
         if better:
@@ -738,7 +511,7 @@ def run_training(parser, args):
     """main after the flags: the config, then --dry-run, --bench, or setup and the training loop."""
     device = resolve_device(args.device)
     cfg, run, ckpt, model, explicit = configure(parser, args)
-    print("config:\n" + format_config(cfg))
+    print("config:\n" + "\n".join(f"  {k} = {v}" for k, v in dataclasses.asdict(cfg).items()))
     print("run: " + ", ".join(f"{k}={v}" for k, v in run.items()) + f", device={device}, out={args.out}")
     if args.dry_run:
         return cfg
