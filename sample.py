@@ -150,24 +150,16 @@ def load_sequences(ds, noise=0.0, seed=0, max_seqs=None):
     return seqs
 
 
-@torch.no_grad()
-def evaluate(model, seqs, history="gt", init="gt", T1=None, steps=None, method=None, seed=0, chunk=256,
-             device="cpu", label="eval"):
-    """Predict every frame t >= T-1 of every sequence; the first T-1 frames are the initial history.
-
-    history "gt": window t sees points[t-T1+1..t] and ground-truth poses[t-T1+1..t-1] (tab:cmp_baselines).
-    history "ar": the poses are the model's own earlier predictions, all sequences advanced together
-    frame by frame (tab:cmp_baselines_ar). T1 <= T is the inference window ("T=4 -> T=3"); the same
-    frames are evaluated for every T1. Returns a dict of (E, J, 9) pred / gt / baselines and (E,) seq, t.
-    """
-    T = model.cfg.T
-    T1 = T1 or T
-    g = torch.Generator(device).manual_seed(seed)
+def start_sequences(seqs, T, history, init, seed):
+    """Give each sequence of at least T frames its history s["hist"] (ground truth, or N(0, I) for the first T-1
+    frames with init noise in rollouts) and return the ground truth and both baselines of its frames t >= T-1.
+    With gt history the baselines read the true previous frames; in rollouts they extrapolate from the same
+    initial frames (iterating 2 x_{t-1} - x_{t-2} from x_{T-3}, x_{T-2} is the straight line below)."""
     g_init = torch.Generator().manual_seed(seed + 1)
     out = {k: [] for k in ("gt", "repeat_last", "const_vel", "seq", "t")}
-    for si, s in enumerate(seqs):  # baselines: with gt history they read the true previous frames;
-        pose = s["pose"]           # in ar mode they extrapolate from the same initial frames (iterating
-        F = len(pose)              # 2x_{t-1} - x_{t-2} from x_{T-3}, x_{T-2} is the straight line below)
+    for si, s in enumerate(seqs):
+        pose = s["pose"]
+        F = len(pose)
         if F < T:
             continue
         s["hist"] = pose.clone()
@@ -184,47 +176,71 @@ def evaluate(model, seqs, history="gt", init="gt", T1=None, steps=None, method=N
         out["gt"].append(pose[t])
         out["seq"].append(torch.full((len(t),), si))
         out["t"].append(t)
+    return {k: torch.cat(v) for k, v in out.items()}
 
-    def predict(windows):  # windows: list of (sequence, t); returns (len, J, 9)
-        P = torch.stack([s["points"][t - T1 + 1:t + 1] for s, t in windows]).to(device)  # (B, T1, N, 3)
-        X = torch.stack([s["hist"][t - T1 + 1:t] for s, t in windows]).to(device)        # (B, T1-1, J, 9)
-        return model.sample(P, X, method=method, generator=g, steps=steps).cpu()
 
-    model.eval()
+def predict_windows(model, valid, T1, g, chunk, device, progress, **kw):
+    """GT history: every window of every sequence, `chunk` windows per model.sample call; (E, J, 9)."""
+    T = model.cfg.T
+    windows = [(s, t) for s in valid for t in range(T - 1, len(s["pose"]))]
+    preds = []
+    for a in range(0, len(windows), chunk):
+        w = windows[a:a + chunk]
+        P = torch.stack([s["points"][t - T1 + 1:t + 1] for s, t in w]).to(device)  # (B, T1, N, 3)
+        X = torch.stack([s["hist"][t - T1 + 1:t] for s, t in w]).to(device)        # (B, T1-1, J, 9)
+        preds.append(model.sample(P, X, generator=g, **kw).cpu())
+        progress(min(a + chunk, len(windows)))
+    return torch.cat(preds)
+
+
+def roll_out(model, valid, T1, g, chunk, progress, method=None, steps=None):
+    """Own predictions as history: one Point2PoseTracker stream per sequence, `chunk` streams per tracker, all
+    advanced frame by frame; each prediction is written into s["hist"], the next window's history. (E, J, 9)."""
+    T = model.cfg.T
+    trackers, done = [], 0
+    for a in range(0, len(valid), chunk):
+        batch = valid[a:a + chunk]
+        tr = Point2PoseTracker(model, method=method, steps=steps, generator=g, batch=len(batch), frames=T1,
+                               n_points=batch[0]["points"].shape[1])
+        tr.reset(torch.stack([s["hist"][T - T1:T - 1] for s in batch]))
+        for t in range(T - T1, T - 1):  # the initial frames fill the window
+            tr.step([s["points"][t] for s in batch])
+        trackers.append((tr, batch))
+    for t in range(T - 1, max(len(s["pose"]) for s in valid)):
+        for tr, batch in trackers:
+            k = [b for b, s in enumerate(batch) if len(s["pose"]) > t]
+            if k:
+                x, _ = tr.step([batch[b]["points"][t] for b in k], streams=k)
+                for b, xs in zip(k, x.cpu()):
+                    batch[b]["hist"][t] = xs
+            done += len(k)
+        progress(done)
+    return torch.cat([s["hist"][T - 1:] for s in valid])
+
+
+@torch.no_grad()
+def evaluate(model, seqs, history="gt", init="gt", T1=None, steps=None, method=None, seed=0, chunk=256,
+             device="cpu", label="eval"):
+    """Predict every frame t >= T-1 of every sequence; the first T-1 frames are the initial history.
+
+    history "gt": window t sees points[t-T1+1..t] and ground-truth poses[t-T1+1..t-1] (tab:cmp_baselines).
+    history "ar": the poses are the model's own earlier predictions, all sequences advanced together
+    frame by frame (tab:cmp_baselines_ar). T1 <= T is the inference window ("T=4 -> T=3"); the same
+    frames are evaluated for every T1. Returns a dict of (E, J, 9) pred / gt / baselines and (E,) seq, t.
+    """
+    T = model.cfg.T
+    T1 = T1 or T
+    g = torch.Generator(device).manual_seed(seed)
+    res = start_sequences(seqs, T, history, init, seed)
     valid = [s for s in seqs if "hist" in s]
+    progress = Progress(label, len(res["t"]))
+    model.eval()
     if history == "gt":
-        windows = [(s, t) for s in valid for t in range(T - 1, len(s["pose"]))]
-        progress, preds = Progress(label, len(windows)), []
-        for a in range(0, len(windows), chunk):
-            preds.append(predict(windows[a:a + chunk]))
-            progress(min(a + chunk, len(windows)))
-        pred = torch.cat(preds)
-    else:  # one Point2PoseTracker stream per sequence, `chunk` streams per tracker
-        F_max = max(len(s["pose"]) for s in valid)
-        progress, done = Progress(label, sum(len(s["pose"]) - T + 1 for s in valid)), 0
-        trackers = []
-        for a in range(0, len(valid), chunk):
-            batch = valid[a:a + chunk]
-            tr = Point2PoseTracker(model, method=method, steps=steps, generator=g, batch=len(batch), frames=T1,
-                                   n_points=batch[0]["points"].shape[1])
-            tr.reset(torch.stack([s["hist"][T - T1:T - 1] for s in batch]))
-            for t in range(T - T1, T - 1):  # the initial frames fill the window
-                tr.step([s["points"][t] for s in batch])
-            trackers.append((tr, batch))
-        for t in range(T - 1, F_max):
-            for tr, batch in trackers:
-                k = [b for b, s in enumerate(batch) if len(s["pose"]) > t]
-                if k:
-                    x, _ = tr.step([batch[b]["points"][t] for b in k], streams=k)
-                    for b, xs in zip(k, x.cpu()):
-                        batch[b]["hist"][t] = xs  # the prediction is the next window's history
-                done += len(k)
-            progress(done)
-        pred = torch.cat([s["hist"][T - 1:] for s in valid])
+        res["pred"] = predict_windows(model, valid, T1, g, chunk, device, progress, method=method, steps=steps)
+    else:
+        res["pred"] = roll_out(model, valid, T1, g, chunk, progress, method=method, steps=steps)
     for s in valid:
         del s["hist"]
-    res = {k: torch.cat(v) for k, v in out.items()}
-    res["pred"] = pred
     return res
 
 
