@@ -20,7 +20,6 @@ T frames of a window, N points, J joints, H x W depth-map pixels.
     python data.py --render-amass IN.npz ... --out OUT.npz  motion capture in, clouds out (--dataset npz:OUT.npz)
 """
 
-import argparse
 import functools
 import math
 import multiprocessing as mp
@@ -33,7 +32,7 @@ import zlib
 import numpy as np
 import torch
 
-from point2pose import SMPL_PARENTS, farthest_point_sample
+from point2pose import NONNEGATIVE, POSITIVE, SMPL_PARENTS, ArgumentParser, farthest_point_sample, number
 
 # -----------------------------------------------------------------------------
 # the skeleton (SMPL's 24 joints)
@@ -1524,23 +1523,29 @@ def show(path, subject=43, actions=("walking_in_place", "kick", "sit_to_stand", 
     print(f"saved {path}")
 
 
-if __name__ == "__main__":
-    ap = argparse.ArgumentParser(description="ToyMVPose3D: build the cache, look at the data, or render motion "
-                                 "capture (AMASS layout) into clouds.")
+def build_parser():
+    ap = ArgumentParser(description="ToyMVPose3D: build the cache, look at the data, or render motion "
+                        "capture (AMASS layout) into clouds.")
     ap.add_argument("--build", action="store_true", help="build the cache for --size and --views")
     ap.add_argument("--size", default="default", choices=sorted(SIZES), help="tiny (seconds), default, full")
     ap.add_argument("--full", action="store_true", help="same as --size full (MVPose3D's scale; hours)")
     ap.add_argument("--views", type=int, default=1, choices=(1, 2, 3, 4), help="sensors per take, fused (default: 1)")
     ap.add_argument("--root", default="data_cache", help="cache folder")
-    ap.add_argument("--seed", type=int, default=0, help="seed of the whole set, or of --render-amass's bodies and sensors")
+    ap.add_argument("--seed", type=number(NONNEGATIVE), default=0,
+                    help="seed of the whole set, or of --render-amass's bodies and sensors")
     ap.add_argument("--show", metavar="PATH", help="save a PNG of depth maps, segmented clouds and skeletons")
     ap.add_argument("--render-amass", nargs="+", metavar="IN.npz", help="SMPL pose files (AMASS layout: poses, trans, "
                     "mocap_framerate), one sequence each, rendered by the toy's bodies and sensors")
     ap.add_argument("--out", metavar="OUT.npz", help="--render-amass: the output, in the layout of NpzSequences")
     ap.add_argument("--fixed-sensor", action="store_true", help="--render-amass: the fixed sensors, not random ones")
-    ap.add_argument("--gpc-check", type=int, metavar="FRAMES", help="measure GPC (sec:supp_gpc) on FRAMES noisy "
-                    "frames: the chamfer distance to the body surface before and after")
-    args = ap.parse_args()
+    ap.add_argument("--gpc-check", type=number(POSITIVE), metavar="FRAMES", help="measure GPC (sec:supp_gpc) on "
+                    "FRAMES noisy frames: the chamfer distance to the body surface before and after")
+    return ap
+
+
+def main(argv=None):
+    ap = build_parser()
+    args = ap.parse_args(argv)
     if args.gpc_check:
         gpc_check(args.gpc_check, seed=args.seed)
     if not (args.build or args.show or args.render_amass or args.gpc_check):
@@ -1562,3 +1567,7 @@ if __name__ == "__main__":
             print(f"{split}: {ds.num_sequences} sequences, {len(ds)} windows (T = 4), {ds.n_padded} frames padded "
                   f"to N = 256", file=sys.stderr)
         print(f"done in {time.time() - t0:.0f} s", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()

@@ -1170,11 +1170,11 @@ def losses(out):
 def test_every_flag_in_the_readme_commands_exists():
     # each `python train.py ...` / `python sample.py ...` / `python data.py ...` line of the README names real flags
     import re
-    parsers = {"train.py": train.build_parser(), "sample.py": sample.build_parser()}
+    parsers = {"train.py": train.build_parser(), "sample.py": sample.build_parser(), "data.py": data.build_parser()}
     known = {k: {o for a in p._actions for o in a.option_strings} for k, p in parsers.items()}
     readme = open(os.path.join(os.path.dirname(os.path.abspath(__file__)), "README.md")).read()
     seen = 0
-    for script, rest in re.findall(r"python (train\.py|sample\.py)([^\n`|#]*)", readme):
+    for script, rest in re.findall(r"python (train\.py|sample\.py|data\.py)([^\n`|#]*)", readme):
         for flag in re.findall(r"(?<![\w-])(--[a-z][a-z0-9-]*)", rest):
             assert flag in known[script], f"README: python {script} ... {flag}: no such flag"
             seen += 1
