@@ -1167,6 +1167,16 @@ def losses(out):
         return [(r["step"], r["loss"]) for r in map(json.loads, f) if "loss" in r]
 
 
+def test_from_checkpoint_rebuilds_the_trained_model_from_its_own_config(trained):
+    path = str(trained / "best.pt")
+    model = Point2Pose.from_checkpoint(path)
+    ckpt = torch.load(path, weights_only=True)
+    assert model.cfg == point2pose.config_from_dict(ckpt["config"])
+    assert all(torch.equal(v, ckpt["model"][k]) for k, v in model.state_dict().items())
+    with pytest.raises(point2pose.CheckpointError, match="not found"):
+        Point2Pose.from_checkpoint(str(trained / "missing.pt"))
+
+
 def test_every_flag_in_the_readme_commands_exists():
     # each `python train.py ...` / `python sample.py ...` / `python data.py ...` line of the README names real flags
     import re
