@@ -700,18 +700,24 @@ def _lap(C):
             col[i], row[j] = j, i
     free = [i for i in range(n) if col[i] < 0]
     for _ in range(2):
-        free = _row_reduction(C, v, free, col, row)
+        free = _row_reduction(C, v, free, col, row, budget=4 * n)
     for f in free:
         _augment(C, v, f, col, row)
     return np.array(row)
 
 
-def _row_reduction(C, v, free, col, row):
+def _row_reduction(C, v, free, col, row, budget):
     """LAPJV's augmenting row reduction (an auction step): each free row takes its cheapest column j1 of C - v,
     and v[j1] drops by the gap to the second cheapest, so the row holds both; the row it displaces goes next
-    (at once if v fell, else in the list returned, the rows still free)."""
+    (at once if v fell, else in the list returned, the rows still free). Rows with nearly equal costs outbid
+    each other by that gap, which can be ~1e-16 (a price war without end in floats), so after `budget` steps
+    the rows still free are returned as they are: every step keeps the duals feasible, and the shortest paths
+    of `_augment` place the rest exactly."""
     k, left = 0, []
     while k < len(free):
+        if budget == 0:
+            return left + free[k:]
+        budget -= 1
         i = free[k]
         k += 1
         r = C[i] - v

@@ -196,6 +196,25 @@ def test_ot_pair_is_optimal_on_tied_costs(B):
         assert C[p.numpy(), np.arange(B)].sum() == C[perms, np.arange(B)].sum(1).min()
 
 
+def test_ot_pair_is_optimal_and_ends_when_rows_differ_by_rounding_error():
+    """Near-identical x0 rows outbid each other for the same column by gaps of ~1e-16 (a price war in the row
+    reduction); the assignment must still end (here: within 20 s), and be optimal."""
+    def hung(*_):
+        raise TimeoutError("ot_pair did not end")
+    g = torch.Generator().manual_seed(0)
+    perms = list(itertools.permutations(range(6)))
+    signal.signal(signal.SIGALRM, hung)
+    signal.alarm(20)
+    for scale in (1e-16, 1e-13, 1e-10):
+        for _ in range(20):
+            x0 = torch.randn(1, 5, generator=g, dtype=torch.float64) + scale * torch.randn(6, 5, generator=g, dtype=torch.float64)
+            x1 = torch.randn(6, 5, generator=g, dtype=torch.float64)
+            p = ot_pair(x0, x1)
+            assert sorted(p.tolist()) == list(range(6))
+            assert plan_cost(x0, x1, p) <= min(plan_cost(x0, x1, list(q)) for q in perms) + 1e-9
+    signal.alarm(0)
+
+
 def test_ot_pair_of_non_finite_points_is_a_permutation():
     x = torch.randn(5, 4)
     x[2, 1] = math.nan
