@@ -422,9 +422,11 @@ TITLES = {"ablation": "tab:ablation (GT poses as previous frames)", "supp_ablati
 
 
 def table_T1(kind, cfg, args):
-    """The inference window of a table's own-prediction rows: --infer-frames, else min(T, 3) ("T=4 -> T=3"),
-    except tab:cmp_sparse's, which take the paper's T1 for their N (SPARSE_T1: "T=4 -> T=2" at N = 128)."""
-    return min(cfg.T, args.infer_frames or (SPARSE_T1.get(cfg.N, 3) if kind == "sparse" else 3))
+    """The inference window of a table's own-prediction rows: --infer-frames, else the paper's min(T, 3) ("T=4 ->
+    T=3"), except tab:cmp_sparse's, which take the paper's T1 for their N (SPARSE_T1: "T=4 -> T=2" at N = 128),
+    and the additions table's, which uses the whole window as `sample.py --history ar` does (ambiguity 11)."""
+    paper = SPARSE_T1.get(cfg.N, 3) if kind == "sparse" else cfg.T if kind == "additions" else 3
+    return min(cfg.T, args.infer_frames or paper)
 
 
 def multi_checkpoint_table(kind, paths, args, device):
