@@ -251,8 +251,8 @@ def _fps_numpy(pt, n):
 
 
 def _argmax_rows(x):
-    """argmax over the last dim of a (B, N) tensor, (B, 1); first index on ties. torch's CPU argmax is
-    about 10x slower than numpy's on these sizes, and FPS calls it n times."""
+    """argmax over the last dim of a (B, N) tensor, (B, 1); first index on ties. On the CPU numpy's
+    argmax has less overhead than torch's at these sizes, and FPS calls it n times."""
     if x.device.type == "cpu":
         return torch.from_numpy(x.numpy().argmax(1)[:, None])
     return x.argmax(-1, keepdim=True)
@@ -291,9 +291,9 @@ def _knn(query, points, k, dist=None):
 
 def _smallest_k(d, k):
     """Indices (..., k) of the k smallest entries of each row of d (..., N), smallest first (index order among
-    equal values). On the CPU torch.topk costs about 2.4 us a row of 256; here one value partition per row
-    gives the k-th smallest, a mask its k positions (one boolean index for all rows) and a sort of k orders
-    them: about 3x faster. Rows with ties at the k-th value (more than k at or below it) are argsorted."""
+    equal values). On the CPU, instead of torch.topk, one value partition per row gives the k-th smallest,
+    a mask its k positions (one boolean index for all rows) and a sort of k orders them (sample.py --bench-ops
+    times it). Rows with ties at the k-th value (more than k at or below it) are argsorted."""
     N = d.shape[-1]
     rows = d.reshape(-1, N)
     below = rows <= np.partition(rows, k - 1, axis=-1)[:, k - 1:k]       # (R, N), at least k per row
