@@ -228,7 +228,9 @@ def _fps(points, n):
 
 def _fps_numpy(pt, n):
     """farthest_point_sample's loop on the CPU for a few clouds, in numpy: the same arithmetic with less per-op
-    overhead than torch (the loop is n small ops; for many clouds torch is as fast). pt (3, B, N) -> (B, n)."""
+    overhead than torch (the loop is n small ops; for many clouds torch is as fast). pt (3, B, N) -> (B, n).
+    One cloud takes its centre by a slice, and the ufuncs are called directly (np.sum's wrapper and a fancy
+    index cost more than the arithmetic at these sizes)."""
     pt = np.ascontiguousarray(pt)
     _, B, N = pt.shape
     rows = np.arange(B)
@@ -238,9 +240,10 @@ def _fps_numpy(pt, n):
     diff, d = np.empty_like(pt), np.empty_like(dist)
     for k in range(n):
         idx[:, k] = far
-        np.subtract(pt, pt[:, rows, far][:, :, None], out=diff)          # (3, B, N) minus the last centre
+        centre = pt[:, :, far[0], None] if B == 1 else pt[:, rows, far][:, :, None]   # (3, B, 1)
+        np.subtract(pt, centre, out=diff)                                 # (3, B, N) minus the last centre
         np.square(diff, out=diff)
-        np.sum(diff, 0, out=d)
+        np.add.reduce(diff, 0, out=d)
         np.minimum(dist, d, out=dist)
         far = dist.argmax(1)                                              # first maximal index on ties
     return idx
@@ -401,6 +404,22 @@ def maxpool(x, dim):
     return x.amax(dim)
 
 
+def attend(x, k, w, n_head):
+    """AttnBlock's forward on its `AttnBlock.params` w (matrices (in, out)): x (B, L, d), k = V (B, heads, S,
+    d/heads) -> (B, L, d). The one implementation of the block. Plain functions on gathered tensors because at
+    B = 1 a module call and its attribute look-ups cost a good part of a (24, 128) x (128, 128) matmul; the
+    sampler passes the matrices made contiguous once (`Point2Pose.sampler_params`), a faster layout for MKL's
+    small matmuls than the transposed view of the weight."""
+    ln_q_w, ln_q_b, q_w, q_b, p_w, p_b, ln_2_w, ln_2_b, m1_w, m1_b, m2_w, m2_b = w
+    B, L, d = x.shape
+    x = x.reshape(B * L, d)
+    q = torch.addmm(q_b, F.layer_norm(x, (d,), ln_q_w, ln_q_b), q_w).view(B, L, n_head, -1).transpose(1, 2)
+    a = F.scaled_dot_product_attention(q, k, k)                            # Softmax(QK^T / sqrt(d_k)) V, V=K
+    x = x + torch.addmm(p_b, a.transpose(1, 2).reshape(B * L, d), p_w)
+    h = F.relu(torch.addmm(m1_b, F.layer_norm(x, (d,), ln_2_w, ln_2_b), m1_w))
+    return (x + torch.addmm(m2_b, h, m2_w)).view(B, L, d)
+
+
 class AttnBlock(nn.Module):
     """eq:attention as a pre-norm transformer block: Attn(f^Q(x), f^K(c), f^K(c)) + x, then an MLP + x.
 
@@ -417,18 +436,19 @@ class AttnBlock(nn.Module):
         self.mlp = mlp(d, 2 * d, d)
 
     def keys(self, ctx):
-        """K = V = f^K(LN(ctx)): ctx (B, S, d_ctx) -> (B, heads, S, d/heads)."""
-        return self.f_k(self.ln_c(ctx)).view(*ctx.shape[:2], self.n_head, -1).transpose(1, 2)
+        """K = V = f^K(LN(ctx)): ctx (..., S, d_ctx) -> (..., heads, S, d/heads)."""
+        return self.f_k(self.ln_c(ctx)).unflatten(-1, (self.n_head, -1)).transpose(-3, -2)
+
+    def params(self):
+        """The tensors `attend` reads, in its order, matrices as (in, out) views (LayerNorms at the default eps)."""
+        return (self.ln_q.weight, self.ln_q.bias, self.f_q.weight.t(), self.f_q.bias, self.proj.weight.t(), self.proj.bias,
+                self.ln_2.weight, self.ln_2.bias, self.mlp[0].weight.t(), self.mlp[0].bias, self.mlp[2].weight.t(),
+                self.mlp[2].bias)
 
     def forward(self, x, ctx=None, k=None):                               # x (B, L, d), ctx (B, S, d_ctx)
         """k: `keys(ctx)` computed once for a ctx that many calls share (then ctx is not read)."""
-        B, L, d = x.shape
-        h = self.ln_q(x)
-        q = self.f_q(h).view(B, L, self.n_head, -1).transpose(1, 2)        # (B, heads, L, d/heads)
-        k = self.keys(h if ctx is None else ctx) if k is None else k
-        a = F.scaled_dot_product_attention(q, k, k)                        # Softmax(QK^T / sqrt(d_k)) V, V=K
-        x = x + self.proj(a.transpose(1, 2).reshape(B, L, d))
-        return x + self.mlp(self.ln_2(x))
+        k = self.keys(self.ln_q(x) if ctx is None else ctx) if k is None else k
+        return attend(x, k, self.params(), self.n_head)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -613,24 +633,38 @@ class Denoiser(nn.Module):
     def __init__(self, cfg, d_x, d_ctx, residual):
         super().__init__()
         d = cfg.d_denoiser
-        self.residual = residual
+        self.residual, self.n_head = residual, cfg.n_head
         self.f_q = mlp(d_x + 6, d, d)
         self.f_k = mlp(d_ctx, d, d)
         self.pos = nn.Parameter(torch.randn(cfg.J, d))
         self.blocks = nn.ModuleList(AttnBlock(d, cfg.n_head) for _ in range(cfg.denoiser_blocks))
         self.f_w = nn.Sequential(nn.LayerNorm(d), mlp(d, d, d_x))
 
-    def forward(self, x_noisy, ctx, e, keys=None, query_e=None):  # (B, J, d_x), (B, J, d_ctx), (B, J, 6)
-        """keys: `keys(ctx)` (then ctx is not read); query_e: `query_e(e)` (then e is not read). The sampler
-        computes both once for all its levels: the same function with the first layers' matmuls split."""
-        if query_e is None:
-            h = self.f_q(torch.cat([x_noisy, e], -1)) + self.pos
-        else:
-            W = self.f_q[0].weight
-            h = self.f_q[2](F.relu(F.linear(x_noisy, W[:, :x_noisy.shape[-1]]) + query_e)) + self.pos
-        for block, k in zip(self.blocks, self.keys(ctx) if keys is None else keys):
+    def forward(self, x_noisy, ctx, e):                                 # (B, J, d_x), (B, J, d_ctx), (B, J, 6)
+        h = self.f_q(torch.cat([x_noisy, e], -1)) + self.pos
+        for block, k in zip(self.blocks, self.keys(ctx)):
             h = block(h, k=k)
         out = self.f_w(h)
+        return x_noisy + out if self.residual else out
+
+    def params(self):
+        """The tensors `run` reads (see `attend`), matrices as (in, out) views: the x_noisy part of f^Q's first
+        layer, f^Q's second layer with the positional vectors added to its bias, each block's
+        `AttnBlock.params`, then f^W."""
+        q1, q2, ln, w1, w2 = self.f_q[0], self.f_q[2], self.f_w[0], self.f_w[1][0], self.f_w[1][2]
+        return (q1.weight[:, :w2.out_features].t(), q2.weight.t(), q2.bias + self.pos, [b.params() for b in self.blocks],
+                ln.weight, ln.bias, w1.weight.t(), w1.bias, w2.weight.t(), w2.bias)
+
+    def run(self, x_noisy, query_e, keys, w):
+        """forward with query_e = `query_e(e)`, keys = `keys(ctx)` and w = `params()`, which the sampler computes
+        once for all its levels: the same function with f^Q's first matmul split. -> (B, J, d_x)."""
+        q1_w, q2_w, q2_b, blocks, ln_w, ln_b, w1_w, w1_b, w2_w, w2_b = w
+        B, J, d_x = x_noisy.shape
+        h = torch.matmul(F.relu(torch.matmul(x_noisy, q1_w) + query_e), q2_w) + q2_b   # (B, J, d)
+        for wb, k in zip(blocks, keys):
+            h = attend(h, k, wb, self.n_head)
+        h = F.layer_norm(h.view(B * J, -1), h.shape[-1:], ln_w, ln_b)
+        out = torch.addmm(w2_b, F.relu(torch.addmm(w1_b, h, w1_w)), w2_w).view(B, J, d_x)
         return x_noisy + out if self.residual else out
 
     def keys(self, ctx, first=None):
@@ -675,9 +709,21 @@ def ddim_step(x_i, x0_pred, abar_i, abar_prev, eta, noise):
         x_prev = sqrt(abar_prev) x0_pred + sqrt(1 - abar_prev - sigma^2) eps_i + sigma * noise
     eta = 1 is the sigma_t the paper writes; eta = 0 is deterministic DDIM. abar_* are floats or tensors."""
     abar_i, abar_prev = torch.as_tensor(abar_i, dtype=x_i.dtype), torch.as_tensor(abar_prev, dtype=x_i.dtype)
-    eps_i = (x_i - abar_i.sqrt() * x0_pred) / (1 - abar_i).sqrt()
+    return _ddim_update(x_i, x0_pred, ddim_coefficients(abar_i, abar_prev, eta), noise)
+
+
+def ddim_coefficients(abar_i, abar_prev, eta):
+    """ddim_step's scalars (sqrt(abar_i), sqrt(1 - abar_i), sqrt(abar_prev), sqrt(1 - abar_prev - sigma^2),
+    sigma) from tensors abar_i, abar_prev of any one shape (the sampler's: all its steps at once)."""
     sigma = eta * ((1 - abar_prev) * (abar_prev - abar_i) / (abar_prev * (1 - abar_i))).clamp(min=0).sqrt()
-    return abar_prev.sqrt() * x0_pred + (1 - abar_prev - sigma ** 2).clamp(min=0).sqrt() * eps_i + sigma * noise
+    return abar_i.sqrt(), (1 - abar_i).sqrt(), abar_prev.sqrt(), (1 - abar_prev - sigma ** 2).clamp(min=0).sqrt(), sigma
+
+
+def _ddim_update(x_i, x0_pred, c, noise):
+    """ddim_step on its `ddim_coefficients` c (numbers, or tensors that broadcast)."""
+    sqrt_abar_i, sqrt_1m_abar_i, sqrt_abar_prev, c_eps, sigma = c
+    eps_i = (x_i - sqrt_abar_i * x0_pred) / sqrt_1m_abar_i
+    return sqrt_abar_prev * x0_pred + c_eps * eps_i + sigma * noise
 
 
 def _lap(C):
@@ -933,7 +979,7 @@ class Point2Pose(nn.Module):
     def _prepare(self, f_px, anchor, levels):
         """What `denoise` computes from F_px, the anchor and the level alone, once for all of a window's levels
         (a list of numbers): the gated skip, the coordinate denoiser's keys, the F_px part of the rotation
-        denoiser's context layer and each level's embedding term. -> a dict for `_denoise_prepared`."""
+        denoiser's context layer and each level's embedding term (L, J, d). -> a dict for `_sample`."""
         e = embeddings(to_device(torch.tensor(levels, dtype=torch.float32), f_px.device), self.cfg.J)   # (L, J, 6)
         prep = {"skip": None if anchor is None else self.gate_weight(f_px) * anchor}
         if self.cfg.joint_denoiser:
@@ -941,18 +987,6 @@ class Point2Pose(nn.Module):
         k1 = self.denoiser_R.f_k[0]
         return {**prep, "J": self.denoiser_J.keys(f_px), "eJ": self.denoiser_J.query_e(e), "eR": self.denoiser_R.query_e(e),
                 "R": F.linear(f_px, k1.weight[:, 3:], k1.bias)}            # (B, J, d)
-
-    def _denoise_prepared(self, x_noisy, prep, level):
-        """`denoise` of x_noisy (B, J, 9) at the level-th of `_prepare`'s levels; equal to it up to float rounding."""
-        skip = prep["skip"]
-        if self.cfg.joint_denoiser:
-            out = self.denoiser_X(x_noisy, None, None, prep["X"], prep["eX"][level])
-            return out if skip is None else skip + out
-        j = self.denoiser_J(x_noisy[..., :3], None, None, prep["J"], prep["eJ"][level])
-        j_pred = j if skip is None else skip[..., :3] + j
-        keys = self.denoiser_R.keys(None, F.linear(j_pred, self.denoiser_R.f_k[0].weight[:, :3]) + prep["R"])
-        r = self.denoiser_R(x_noisy[..., 3:], None, None, keys, prep["eR"][level])
-        return torch.cat([j_pred, r if skip is None else skip[..., 3:] + r], -1)
 
     def gate_weight(self, f_px):
         """history_residual's gate g = sigmoid(5 Linear(F_px)) (B, J, 1); the factor 5 lets the gate open fully,
@@ -1069,7 +1103,7 @@ class Point2Pose(nn.Module):
 
         DM: X_I ~ N(0, I); for i = I..1 (or a DDIM subsequence of `steps` levels) X_pred_i = denoise(X_i),
         X_{i-1} = ddim_step(...); returns X_pred at the last step. The algorithm runs the J chain to the end
-        and then the R chain; the J chain never reads R, so running them side by side is the same.
+        and then the R chain, as `_sample` does (the R chain's contexts then pass f^K for all levels at once).
         OT-CFM: X_0 ~ N(0, I); for i = 0..I-1, X_pred_i = denoise(X_i) and
         "literal":          X_{i+1} = Perturb_OT-CFM(X_pred_i, i+1), fresh noise, each window on its own;
         "literal_batch_ot": the same with the fresh noise OT-paired with the whole batch's X_pred_i;
@@ -1112,37 +1146,76 @@ class Point2Pose(nn.Module):
         change nothing in them (in one (B, J, 9) call a row's values can change with B)."""
         return torch.stack([torch.randn(n, self.cfg.J, 9, generator=generator, device=device) for _ in range(B)], 1)
 
-    def _sample(self, f_px, anchor, method, generator, steps):
-        """The sampler of `sample` from F_px (B, J, k_px) and the anchor (B, J, 9) or None -> X_pred (B, J, 9)."""
+    def sampler_params(self):
+        """Each denoiser's `Denoiser.params` with every tensor contiguous: matrices (in, out), the faster matmul
+        at small B (`attend`). The copy is worth making once rather than per window: a tracker keeps one (the
+        weights as they were at its start); `sample` makes its own per call."""
+        def copy(w):
+            return [copy(v) for v in w] if isinstance(w, (list, tuple)) else w.detach().contiguous()
+        names = ("X",) if self.cfg.joint_denoiser else ("J", "R")
+        return {n: copy(getattr(self, "denoiser_" + n).params()) for n in names}
+
+    def _sample(self, f_px, anchor, method, generator, steps, params=None):
+        """The sampler of `sample` from F_px (B, J, k_px) and the anchor (B, J, 9) or None -> X_pred (B, J, 9);
+        params: `sampler_params()` (None: made here). The J chain runs to its end first; then the R chain's
+        contexts [J_pred_i; F_px] of all levels pass f^K in one batch, and the R chain runs."""
         cfg = self.cfg
         B, dev = f_px.shape[0], f_px.device
         if cfg.regression:
             return self.denoise(torch.zeros(B, cfg.J, 9, device=dev), f_px, 0, anchor)
         # X_I or X_0, then DM: one noise per step; literal OT-CFM: eps and Z_0 at each level but the last
         n = 1 + steps if method == "dm" else 1 if cfg.cfm_sampler == "euler" else 2 * steps - 1
-        noise = iter(self._window_noise(B, n, generator, dev))           # (B, J, 9) per next()
-        x = next(noise)
+        noise = self._window_noise(B, n, generator, dev)                  # (n, B, J, 9)
         if method == "dm":
             levels = torch.linspace(cfg.I, 0, steps + 1).round().long().tolist()
-            prep = self._prepare(f_px, anchor, levels[:-1])
-            for k, (i, i_prev) in enumerate(zip(levels[:-1], levels[1:])):
-                x0_pred = self._denoise_prepared(x, prep, k)
-                x = ddim_step(x, x0_pred, self.abar[i], self.abar[i_prev], cfg.eta, next(noise))
-            return x
-        levels = [k * cfg.I / steps for k in range(steps)] + [cfg.I]
-        prep = self._prepare(f_px, anchor, levels[:-1])
-        for k, (i, i_next) in enumerate(zip(levels[:-1], levels[1:])):
-            x1_pred = self._denoise_prepared(x, prep, k)
-            if i_next == cfg.I:
-                return x1_pred
-            t, t_next = i / cfg.I, i_next / cfg.I
+        else:
+            levels = [k * cfg.I / steps for k in range(steps)] + [cfg.I]
+        update, prep = self._update(method, levels), self._prepare(f_px, anchor, levels[:-1])
+        w = self.sampler_params() if params is None else params
+        if cfg.joint_denoiser:
+            return self._chain(self.denoiser_X, w["X"], prep["eX"], lambda k: prep["X"], noise, update, prep["skip"])[1]
+        s = prep["skip"]
+        s_j, s_r = (None, None) if s is None else (s[..., :3], s[..., 3:])
+        j_pred, x_j = self._chain(self.denoiser_J, w["J"], prep["eJ"], lambda k: prep["J"], noise[..., :3], update, s_j)
+        first = F.linear(j_pred, self.denoiser_R.f_k[0].weight[:, :3]) + prep["R"]   # (L, B, J, d)
+        keys = self.denoiser_R.keys(None, first)                           # per block (L, B, heads, J, d/heads)
+        _, x_r = self._chain(self.denoiser_R, w["R"], prep["eR"], lambda k: [kb[k] for kb in keys], noise[..., 3:], update, s_r)
+        return torch.cat([x_j, x_r], -1)
+
+    def _chain(self, den, w, query_e, keys, noise, update, skip):
+        """One denoiser's chain from its first noise: at each level k, den.run on its params w, query_e[k] and
+        keys(k), plus the skip (or None), then `update` to the next level. noise (n, B, J, c) -> predictions
+        (L, B, J, c), output."""
+        x, preds = noise[0], []
+        for k in range(len(query_e)):
+            p = den.run(x, query_e[k], keys(k), w)
+            preds.append(p if skip is None else skip + p)
+            x = update(x, preds[-1], k, noise)
+        return torch.stack(preds), x
+
+    def _update(self, method, levels):
+        """The sampler's move from the k-th level to the next, for one chain: update(x_k, X_pred_k, k, noise) with
+        noise the chain's draws (n, B, J, c); the step's scalars are computed here, once for all levels.
+        DM: ddim_step. OT-CFM "literal": X_{k+1} = Perturb_OT-CFM(X_pred_k, k+1) with the chain's next eps and
+        Z_0; "literal_batch_ot": that Z_0 OT-paired with the batch's X_pred_k (`ot_pair`, per chain as
+        `_ot_noise` pairs J and R apart); "euler": the ODE step. OT-CFM's last level returns X_pred."""
+        cfg = self.cfg
+        if method == "dm":
+            c = ddim_coefficients(self.abar[levels[:-1]], self.abar[levels[1:]], cfg.eta)
+            c = list(zip(*(v.tolist() for v in c)))                         # per step, 5 numbers
+            return lambda x, p, k, noise: _ddim_update(x, p, c[k], noise[k + 1])
+        t = [i / cfg.I for i in levels]
+
+        def update(x, p, k, noise):
+            if k == len(levels) - 2:
+                return p
             if cfg.cfm_sampler == "euler":
-                x = x + (t_next - t) * (x1_pred - x) / (1 - t)
-            else:
-                eps, z0 = next(noise), next(noise)
-                if cfg.cfm_sampler == "literal_batch_ot":
-                    z0 = self._ot_noise(x1_pred, eps=z0)                  # pi(eps, X_pred_i) over the batch
-                x = cfm_perturb(z0, x1_pred, t_next, cfg.sigma, eps)
+                return x + (t[k + 1] - t[k]) * (p - x) / (1 - t[k])
+            eps, z0 = noise[2 * k + 1], noise[2 * k + 2]
+            if cfg.cfm_sampler == "literal_batch_ot":
+                z0 = z0[ot_plans([(z0.flatten(1), p.flatten(1))])[0]]        # pi(eps, X_pred_k) over the batch
+            return cfm_perturb(z0, p, t[k + 1], cfg.sigma, eps)
+        return update
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -1308,7 +1381,8 @@ class Point2PoseTracker:
     and returns (B, J, 9) poses and (B, 3) centres; streams (indices) advances only those. A 2-D points
     is one cloud and gives (J, 9), (3,). The first T-1 frames after reset fill the window: their poses
     are the initial history's (reset(pose), or N(0, I) drawn from generator as sample.py --init noise).
-    frames: the window T1 <= T; n_points: the N clouds are sampled to (default: the model's N).
+    frames: the window T1 <= T; n_points: the N clouds are sampled to (default: the model's N). The denoisers'
+    weights are copied at construction (`Point2Pose.sampler_params`): a model changed later needs a new tracker.
     timed=True adds each stage's seconds (`bench_clock`) to .timings ("fps", "encoder", "denoiser")."""
 
     def __init__(self, model, method=None, steps=None, generator=None, batch=1, frames=None, n_points=None, timed=False):
@@ -1330,6 +1404,7 @@ class Point2PoseTracker:
             raise ValueError(f"batch must be an integer >= 1, got {batch!r}")
         # the tokens can be kept only where nothing turns the clouds per window (to_heading_frame)
         self.keep_tokens = not cfg.heading_frame or cfg.no_pose_point
+        self.params = None if self.plain else model.sampler_params()      # the weights as they are now
         self.timed, self.timings = timed, {"fps": 0.0, "encoder": 0.0, "denoiser": 0.0}
         self.reset()                                                      # draws nothing yet
 
@@ -1432,7 +1507,7 @@ class Point2PoseTracker:
             f_px = m.encode(points, hist, {k: v[r] for k, v in self.groups.items()})
         anchor = m.anchor(hist)
         t0 = self._stage("encoder", t0)
-        x = m._finish(m._sample(f_px, anchor, self.method, self.generator, self.steps), Rz, clouds)
+        x = m._finish(m._sample(f_px, anchor, self.method, self.generator, self.steps, self.params), Rz, clouds)
         self._stage("denoiser", t0)
         self.history[r] = torch.cat([history[:, 1:], x[:, None]], 1)
         return x

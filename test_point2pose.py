@@ -357,6 +357,48 @@ def test_rotation_denoiser_residual_flag_adds_the_noisy_rotations():
     assert torch.equal(out[..., 3:], X[..., 3:])
 
 
+def test_denoiser_run_on_the_sampler_params_is_its_forward():
+    model = Point2Pose(Point2PoseConfig(denoiser_blocks=2, rotation_residual=True, **SMALL))
+    g = torch.Generator().manual_seed(0)
+    den, w = model.denoiser_R, model.sampler_params()["R"]
+    x, e = torch.randn(3, 24, 6, generator=g), torch.randn(3, 24, 6, generator=g)
+    ctx = torch.randn(3, 24, den.f_k[0].in_features, generator=g)
+    with torch.no_grad():
+        assert torch.allclose(den.run(x, den.query_e(e), den.keys(ctx), w), den(x, ctx, e), atol=1e-5)
+
+
+@pytest.mark.parametrize("generative,cfm_sampler", [("dm", "literal"), ("cfm", "literal"), ("cfm", "euler")])
+def test_sample_is_the_loop_of_denoise_and_its_step_written_out(generative, cfm_sampler):
+    """alg:algorithm_inference / eq:cfm_inference_perturb with `denoise` on the whole pose at each level (the J
+    and R chains side by side): the sampler's J chain first and its batched R contexts change only rounding."""
+    model = Point2Pose(Point2PoseConfig(generative=generative, cfm_sampler=cfm_sampler, history_residual="last",
+                                        **SMALL)).eval()
+    cfg, steps = model.cfg, 5
+    P, H, _ = batch(1, 4, 64)
+    got = model.sample(P, H, generator=torch.Generator().manual_seed(1), steps=steps)
+    n = steps + 1 if generative == "dm" else 1 if cfm_sampler == "euler" else 2 * steps - 1
+    noise = iter(torch.randn(n, 1, cfg.J, 9, generator=torch.Generator().manual_seed(1)))   # window 0's draws
+    with torch.no_grad():
+        f_px, anchor = model.encode(P, H), model.anchor(H)
+        x = next(noise)
+        if generative == "dm":
+            levels = torch.linspace(cfg.I, 0, steps + 1).round().long().tolist()
+            for i, i_prev in zip(levels[:-1], levels[1:]):
+                x0 = model.denoise(x, f_px, i, anchor)
+                x = ddim_step(x, x0, model.abar[i], model.abar[i_prev], cfg.eta, next(noise))
+        for k in range(steps if generative == "cfm" else 0):
+            t, t_next = k / steps, (k + 1) / steps
+            x1 = model.denoise(x, f_px, t * cfg.I, anchor)
+            if k == steps - 1:
+                x = x1
+            elif cfm_sampler == "euler":
+                x = x + (t_next - t) * (x1 - x) / (1 - t)
+            else:
+                eps, z0 = next(noise), next(noise)
+                x = cfm_perturb(z0, x1, t_next, cfg.sigma, eps)
+    assert torch.allclose(got, x, atol=1e-5)
+
+
 def test_history_residual_adds_the_gated_last_history_pose():
     model = Point2Pose(Point2PoseConfig(history_residual="velocity", **SMALL))
     P, H, X = batch(2, 4, 64)
