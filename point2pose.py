@@ -408,7 +408,7 @@ def attend(x, k, w, n_head):
     """AttnBlock's forward on its `AttnBlock.params` w (matrices (in, out)): x (B, L, d), k = V (B, heads, S,
     d/heads) -> (B, L, d). The one implementation of the block. Plain functions on gathered tensors because at
     B = 1 a module call and its attribute look-ups cost a good part of a (24, 128) x (128, 128) matmul; the
-    sampler passes the matrices made contiguous once (`Point2Pose.sampler_params`), a faster layout for MKL's
+    sampler passes the matrices made contiguous once (`Point2Pose.sampler_plan`), a faster layout for MKL's
     small matmuls than the transposed view of the weight."""
     ln_q_w, ln_q_b, q_w, q_b, p_w, p_b, ln_2_w, ln_2_b, m1_w, m1_b, m2_w, m2_b = w
     B, L, d = x.shape
@@ -416,6 +416,34 @@ def attend(x, k, w, n_head):
     q = torch.addmm(q_b, F.layer_norm(x, (d,), ln_q_w, ln_q_b), q_w).view(B, L, n_head, -1).transpose(1, 2)
     a = F.scaled_dot_product_attention(q, k, k)                            # Softmax(QK^T / sqrt(d_k)) V, V=K
     x = x + torch.addmm(p_b, a.transpose(1, 2).reshape(B * L, d), p_w)
+    h = F.relu(torch.addmm(m1_b, F.layer_norm(x, (d,), ln_2_w, ln_2_b), m1_w))
+    return (x + torch.addmm(m2_b, h, m2_w)).view(B, L, d)
+
+
+def fold_keys(k, w):
+    """The key side of `attend` folded into its query and output matmuls, for queries that share the keys k
+    (..., heads, S, d_k) of one context (the sampler's levels): with w's f^Q = (W^Q, b^Q), proj = (W^P, b^P),
+        M = W^Q_h k_h^T / sqrt(d_k) (..., d, heads*S),  c = b^Q_h k_h^T / sqrt(d_k) (..., 1, heads*S),
+        V = k_h W^P_h (..., heads*S, d),  so that  Attn(h) W^P = Softmax_h(h M + c) V  for h = LN(x):
+    the same function, the product taken in the other order. M^T and V are one matmul per head; both are
+    made contiguous, the layout of the fast small matmul. -> (M, c, V)."""
+    q_w, q_b, p_w = w[2], w[3], w[4]
+    *lead, heads, S, d_k = k.shape
+    d = q_w.shape[0]
+    W = torch.cat([q_w.view(d, heads, d_k).permute(1, 2, 0) * d_k ** -0.5, p_w.view(heads, d_k, d)], -1)   # (heads, d_k, 2d)
+    MV = torch.bmm(k.movedim(-3, 0).reshape(heads, -1, d_k), W)            # (heads, N*S, 2d)
+    MV = MV.view(heads, *lead, S, 2 * d).movedim(0, -3).flatten(-3, -2)    # (..., heads*S, 2d)
+    c = (k @ (q_b.view(heads, d_k, 1) * d_k ** -0.5)).flatten(-3).unsqueeze(-2)   # (..., 1, heads*S)
+    return MV[..., :d].transpose(-1, -2).contiguous(), c, MV[..., d:].contiguous()
+
+
+def attend_folded(x, f, w, n_head):
+    """`attend` of x (B, L, d) on its keys folded by `fold_keys` (f = (M, c, V), each with batch dim B)."""
+    ln_q_w, ln_q_b, _, _, _, p_b, ln_2_w, ln_2_b, m1_w, m1_b, m2_w, m2_b = w
+    M, c, V = f
+    B, L, d = x.shape
+    s = torch.baddbmm(c, F.layer_norm(x, (d,), ln_q_w, ln_q_b), M)         # (B, L, heads*S) scores
+    x = (torch.baddbmm(x, torch.softmax(s.view(B, L, n_head, -1), -1).view(B, L, -1), V) + p_b).view(B * L, d)
     h = F.relu(torch.addmm(m1_b, F.layer_norm(x, (d,), ln_2_w, ln_2_b), m1_w))
     return (x + torch.addmm(m2_b, h, m2_w)).view(B, L, d)
 
@@ -656,16 +684,21 @@ class Denoiser(nn.Module):
                 ln.weight, ln.bias, w1.weight.t(), w1.bias, w2.weight.t(), w2.bias)
 
     def run(self, x_noisy, query_e, keys, w):
-        """forward with query_e = `query_e(e)`, keys = `keys(ctx)` and w = `params()`, which the sampler computes
-        once for all its levels: the same function with f^Q's first matmul split. -> (B, J, d_x)."""
+        """forward from query_e = `query_e(e)`, w = `params()` and keys = `keys(ctx)` or `fold(keys(ctx), w)`, which
+        the sampler computes once for all its levels: the same function with f^Q's first matmul split (and the
+        keys, if folded, taken into the attention's matmuls: `fold_keys`). -> (B, J, d_x)."""
         q1_w, q2_w, q2_b, blocks, ln_w, ln_b, w1_w, w1_b, w2_w, w2_b = w
         B, J, d_x = x_noisy.shape
         h = torch.matmul(F.relu(torch.matmul(x_noisy, q1_w) + query_e), q2_w) + q2_b   # (B, J, d)
         for wb, k in zip(blocks, keys):
-            h = attend(h, k, wb, self.n_head)
+            h = attend_folded(h, k, wb, self.n_head) if isinstance(k, tuple) else attend(h, k, wb, self.n_head)
         h = F.layer_norm(h.view(B * J, -1), h.shape[-1:], ln_w, ln_b)
         out = torch.addmm(w2_b, F.relu(torch.addmm(w1_b, h, w1_w)), w2_w).view(B, J, d_x)
         return x_noisy + out if self.residual else out
+
+    def fold(self, keys, w):
+        """`fold_keys` of each block's keys (`keys`) on its params (w: `params()`)."""
+        return [fold_keys(k, wb) for k, wb in zip(keys, w[3])]
 
     def keys(self, ctx, first=None):
         """Every block's K = V of ctx (B, J, d_ctx); first: the first layer of f^K already applied (pre-ReLU)."""
@@ -707,9 +740,12 @@ def ddim_step(x_i, x0_pred, abar_i, abar_prev, eta, noise):
         eps_i  = (x_i - sqrt(abar_i) x0_pred) / sqrt(1 - abar_i)
         sigma  = eta * sqrt((1 - abar_prev)(abar_prev - abar_i) / (abar_prev (1 - abar_i)))
         x_prev = sqrt(abar_prev) x0_pred + sqrt(1 - abar_prev - sigma^2) eps_i + sigma * noise
-    eta = 1 is the sigma_t the paper writes; eta = 0 is deterministic DDIM. abar_* are floats or tensors."""
+    eta = 1 is the sigma_t the paper writes; eta = 0 is deterministic DDIM. abar_* are floats or tensors.
+    The sampler takes the same scalars (`ddim_coefficients`) once for all its steps (`Point2Pose._stepper`)."""
     abar_i, abar_prev = torch.as_tensor(abar_i, dtype=x_i.dtype), torch.as_tensor(abar_prev, dtype=x_i.dtype)
-    return _ddim_update(x_i, x0_pred, ddim_coefficients(abar_i, abar_prev, eta), noise)
+    sqrt_abar_i, sqrt_1m_abar_i, sqrt_abar_prev, c_eps, sigma = ddim_coefficients(abar_i, abar_prev, eta)
+    eps_i = (x_i - sqrt_abar_i * x0_pred) / sqrt_1m_abar_i
+    return sqrt_abar_prev * x0_pred + c_eps * eps_i + sigma * noise
 
 
 def ddim_coefficients(abar_i, abar_prev, eta):
@@ -717,13 +753,6 @@ def ddim_coefficients(abar_i, abar_prev, eta):
     sigma) from tensors abar_i, abar_prev of any one shape (the sampler's: all its steps at once)."""
     sigma = eta * ((1 - abar_prev) * (abar_prev - abar_i) / (abar_prev * (1 - abar_i))).clamp(min=0).sqrt()
     return abar_i.sqrt(), (1 - abar_i).sqrt(), abar_prev.sqrt(), (1 - abar_prev - sigma ** 2).clamp(min=0).sqrt(), sigma
-
-
-def _ddim_update(x_i, x0_pred, c, noise):
-    """ddim_step on its `ddim_coefficients` c (numbers, or tensors that broadcast)."""
-    sqrt_abar_i, sqrt_1m_abar_i, sqrt_abar_prev, c_eps, sigma = c
-    eps_i = (x_i - sqrt_abar_i * x0_pred) / sqrt_1m_abar_i
-    return sqrt_abar_prev * x0_pred + c_eps * eps_i + sigma * noise
 
 
 def _lap(C):
@@ -976,17 +1005,15 @@ class Point2Pose(nn.Module):
         r_pred = skip[..., 3:] + self.denoiser_R(x_noisy[..., 3:], torch.cat([j_pred, f_px], -1), e)
         return torch.cat([j_pred, r_pred], -1)
 
-    def _prepare(self, f_px, anchor, levels):
-        """What `denoise` computes from F_px, the anchor and the level alone, once for all of a window's levels
-        (a list of numbers): the gated skip, the coordinate denoiser's keys, the F_px part of the rotation
-        denoiser's context layer and each level's embedding term (L, J, d). -> a dict for `_sample`."""
-        e = embeddings(to_device(torch.tensor(levels, dtype=torch.float32), f_px.device), self.cfg.J)   # (L, J, 6)
+    def _prepare(self, f_px, anchor):
+        """What `denoise` computes from F_px and the anchor alone, once for all of a window's levels: the gated
+        skip, the keys of the coordinate denoiser (or the joint one) and the F_px part of the rotation
+        denoiser's context layer (B, J, d). -> a dict for `_sample`."""
         prep = {"skip": None if anchor is None else self.gate_weight(f_px) * anchor}
         if self.cfg.joint_denoiser:
-            return {**prep, "X": self.denoiser_X.keys(f_px), "eX": self.denoiser_X.query_e(e)}
+            return {**prep, "X": self.denoiser_X.keys(f_px)}
         k1 = self.denoiser_R.f_k[0]
-        return {**prep, "J": self.denoiser_J.keys(f_px), "eJ": self.denoiser_J.query_e(e), "eR": self.denoiser_R.query_e(e),
-                "R": F.linear(f_px, k1.weight[:, 3:], k1.bias)}            # (B, J, d)
+        return {**prep, "J": self.denoiser_J.keys(f_px), "R": F.linear(f_px, k1.weight[:, 3:], k1.bias)}
 
     def gate_weight(self, f_px):
         """history_residual's gate g = sigmoid(5 Linear(F_px)) (B, J, 1); the factor 5 lets the gate open fully,
@@ -1129,7 +1156,8 @@ class Point2Pose(nn.Module):
         inputs, history, _ = self.check_inputs(points, history)
         groups = self.group_frames(inputs)                                # distances only: before the turn
         points, history, Rz = self.to_heading_frame(inputs, history)
-        x = self._sample(self.encode(points, history, groups), self.anchor(history), method, generator, steps)
+        plan = self.sampler_plan(method, steps)
+        x = self._sample(self.encode(points, history, groups), self.anchor(history), generator, plan)
         return self._finish(x, Rz, inputs)
 
     def _finish(self, x, Rz, inputs):
@@ -1146,74 +1174,107 @@ class Point2Pose(nn.Module):
         change nothing in them (in one (B, J, 9) call a row's values can change with B)."""
         return torch.stack([torch.randn(n, self.cfg.J, 9, generator=generator, device=device) for _ in range(B)], 1)
 
-    def sampler_params(self):
-        """Each denoiser's `Denoiser.params` with every tensor contiguous: matrices (in, out), the faster matmul
-        at small B (`attend`). The copy is worth making once rather than per window: a tracker keeps one (the
-        weights as they were at its start); `sample` makes its own per call."""
+    @torch.no_grad()
+    def sampler_plan(self, method, steps):
+        """What the sampler takes from the weights and the levels alone, for `_sample`: the levels, the step's
+        scalars (DM: `ddim_coefficients` per step; OT-CFM: t = i/I per level), and per denoiser its
+        `Denoiser.params` with every tensor contiguous (matrices (in, out), the faster layout for MKL's small
+        matmuls: see `attend`) and its [e_i; e_J] term of every level (L, J, d). A tracker makes one plan (the
+        weights as they are then); `sample` makes one per call."""
+        cfg = self.cfg
+        if method == "dm":
+            levels = torch.linspace(cfg.I, 0, steps + 1).round().long().tolist()
+            c = ddim_coefficients(self.abar[levels[:-1]], self.abar[levels[1:]], cfg.eta)
+            coef = list(zip(*(v.tolist() for v in c)))                      # per step, 5 numbers
+        else:
+            levels = [k * cfg.I / steps for k in range(steps)] + [cfg.I]
+            coef = [i / cfg.I for i in levels]
+        e = embeddings(to_device(torch.tensor(levels[:-1], dtype=torch.float32), self.abar.device), cfg.J)   # (L, J, 6)
+
         def copy(w):
             return [copy(v) for v in w] if isinstance(w, (list, tuple)) else w.detach().contiguous()
-        names = ("X",) if self.cfg.joint_denoiser else ("J", "R")
-        return {n: copy(getattr(self, "denoiser_" + n).params()) for n in names}
+        plan = {"method": method, "levels": levels, "coef": coef}
+        for name in ("X",) if cfg.joint_denoiser else ("J", "R"):
+            den = getattr(self, "denoiser_" + name)
+            plan[name] = copy(den.params()), den.query_e(e)
+        return plan
 
-    def _sample(self, f_px, anchor, method, generator, steps, params=None):
-        """The sampler of `sample` from F_px (B, J, k_px) and the anchor (B, J, 9) or None -> X_pred (B, J, 9);
-        params: `sampler_params()` (None: made here). The J chain runs to its end first; then the R chain's
-        contexts [J_pred_i; F_px] of all levels pass f^K in one batch, and the R chain runs."""
-        cfg = self.cfg
+    def _sample(self, f_px, anchor, generator, plan):
+        """The sampler of `sample` from F_px (B, J, k_px) and the anchor (B, J, 9) or None -> X_pred (B, J, 9),
+        on a `sampler_plan`. The J chain runs to its end first; then the R chain's contexts [J_pred_i; F_px] of
+        all levels pass f^K (`_rotation_keys`), and the R chain runs. The keys of one context shared by all
+        levels (J's, or X's) are folded (`fold_keys`); the R keys, one set per level, are not: folding costs
+        more than it saves when each set serves a single query."""
+        cfg, steps = self.cfg, len(plan["levels"]) - 1
         B, dev = f_px.shape[0], f_px.device
         if cfg.regression:
             return self.denoise(torch.zeros(B, cfg.J, 9, device=dev), f_px, 0, anchor)
         # X_I or X_0, then DM: one noise per step; literal OT-CFM: eps and Z_0 at each level but the last
-        n = 1 + steps if method == "dm" else 1 if cfg.cfm_sampler == "euler" else 2 * steps - 1
+        n = 1 + steps if plan["method"] == "dm" else 1 if cfg.cfm_sampler == "euler" else 2 * steps - 1
         noise = self._window_noise(B, n, generator, dev)                  # (n, B, J, 9)
-        if method == "dm":
-            levels = torch.linspace(cfg.I, 0, steps + 1).round().long().tolist()
-        else:
-            levels = [k * cfg.I / steps for k in range(steps)] + [cfg.I]
-        update, prep = self._update(method, levels), self._prepare(f_px, anchor, levels[:-1])
-        w = self.sampler_params() if params is None else params
+        prep = self._prepare(f_px, anchor)
         if cfg.joint_denoiser:
-            return self._chain(self.denoiser_X, w["X"], prep["eX"], lambda k: prep["X"], noise, update, prep["skip"])[1]
+            (w, e), f = plan["X"], self.denoiser_X.fold(prep["X"], plan["X"][0])
+            return self._chain(self.denoiser_X, w, e, lambda k: f, self._stepper(plan, noise), noise, prep["skip"])[1]
         s = prep["skip"]
         s_j, s_r = (None, None) if s is None else (s[..., :3], s[..., 3:])
-        j_pred, x_j = self._chain(self.denoiser_J, w["J"], prep["eJ"], lambda k: prep["J"], noise[..., :3], update, s_j)
-        first = F.linear(j_pred, self.denoiser_R.f_k[0].weight[:, :3]) + prep["R"]   # (L, B, J, d)
-        keys = self.denoiser_R.keys(None, first)                           # per block (L, B, heads, J, d/heads)
-        _, x_r = self._chain(self.denoiser_R, w["R"], prep["eR"], lambda k: [kb[k] for kb in keys], noise[..., 3:], update, s_r)
+        (w, e), f = plan["J"], self.denoiser_J.fold(prep["J"], plan["J"][0])
+        j_pred, x_j = self._chain(self.denoiser_J, w, e, lambda k: f, self._stepper(plan, noise[..., :3]), noise[..., :3], s_j)
+        (w, e), keys = plan["R"], self._rotation_keys(j_pred, prep["R"])
+        _, x_r = self._chain(self.denoiser_R, w, e, keys, self._stepper(plan, noise[..., 3:]), noise[..., 3:], s_r)
         return torch.cat([x_j, x_r], -1)
 
-    def _chain(self, den, w, query_e, keys, noise, update, skip):
+    def _rotation_keys(self, j_pred, ctx_f_px):
+        """keys(k): the R denoiser's keys (`Denoiser.keys`) at level k from its context [J_pred_k; F_px], with
+        j_pred (L, B, J, 3) and ctx_f_px the F_px part of f^K's first layer (B, J, d). Levels pass f^K together,
+        as many as keep a batch near 2^20 values (at B = 1 all of them, where the per-op overhead is the cost;
+        at large B one at a time), each batch when its first level is asked for (k in order)."""
+        den, n, done = self.denoiser_R, max(1, 2 ** 20 // ctx_f_px.numel()), {}
+
+        def keys(k):
+            if k not in done:
+                done.clear()
+                first = F.linear(j_pred[k:k + n], den.f_k[0].weight[:, :3]) + ctx_f_px   # (n, B, J, d)
+                batch = den.keys(None, first)                               # per block (n, B, heads, J, d/heads)
+                done.update({k + i: [kb[i] for kb in batch] for i in range(len(first))})
+            return done[k]
+        return keys
+
+    def _chain(self, den, w, query_e, keys, update, noise, skip):
         """One denoiser's chain from its first noise: at each level k, den.run on its params w, query_e[k] and
-        keys(k), plus the skip (or None), then `update` to the next level. noise (n, B, J, c) -> predictions
-        (L, B, J, c), output."""
+        keys(k), plus the skip (or None), then `update` (`_stepper`) to the next level. noise (n, B, J, c) ->
+        predictions (L, B, J, c), output."""
         x, preds = noise[0], []
         for k in range(len(query_e)):
             p = den.run(x, query_e[k], keys(k), w)
             preds.append(p if skip is None else skip + p)
-            x = update(x, preds[-1], k, noise)
+            x = update(x, preds[-1], k)
         return torch.stack(preds), x
 
-    def _update(self, method, levels):
-        """The sampler's move from the k-th level to the next, for one chain: update(x_k, X_pred_k, k, noise) with
-        noise the chain's draws (n, B, J, c); the step's scalars are computed here, once for all levels.
-        DM: ddim_step. OT-CFM "literal": X_{k+1} = Perturb_OT-CFM(X_pred_k, k+1) with the chain's next eps and
-        Z_0; "literal_batch_ot": that Z_0 OT-paired with the batch's X_pred_k (`ot_pair`, per chain as
-        `_ot_noise` pairs J and R apart); "euler": the ODE step. OT-CFM's last level returns X_pred."""
-        cfg = self.cfg
-        if method == "dm":
-            c = ddim_coefficients(self.abar[levels[:-1]], self.abar[levels[1:]], cfg.eta)
-            c = list(zip(*(v.tolist() for v in c)))                         # per step, 5 numbers
-            return lambda x, p, k, noise: _ddim_update(x, p, c[k], noise[k + 1])
-        t = [i / cfg.I for i in levels]
+    def _stepper(self, plan, noise):
+        """update(x_k, X_pred_k, k) -> x_{k+1} for one chain with draws noise (n, B, J, c), in few ops: the noise
+        terms are formed for all levels at once. DM: ddim_step, as x_pred * sqrt(abar_prev) + sigma noise +
+        (x_k - sqrt(abar_k) x_pred) * c_eps / sqrt(1 - abar_k). OT-CFM "literal": Perturb_OT-CFM(X_pred_k, k+1)
+        = t X_pred + ((1 - t) Z_0 + sigma eps) with the chain's next eps and Z_0; "literal_batch_ot": that Z_0
+        OT-paired with the batch's X_pred_k (`ot_pair`, per chain as `_ot_noise` pairs J and R apart);
+        "euler": the ODE step. OT-CFM's last level returns X_pred."""
+        cfg, coef, last = self.cfg, plan["coef"], len(plan["levels"]) - 2
+        if plan["method"] == "dm":
+            sn = noise[1:] * noise.new_tensor([c[4] for c in coef]).view(-1, 1, 1, 1)   # sigma * noise per step
+            return lambda x, p, k: torch.add(sn[k], p, alpha=coef[k][2]).add_(
+                torch.sub(x, p, alpha=coef[k][0]), alpha=coef[k][3] / coef[k][1])
+        t = coef
+        if cfg.cfm_sampler == "literal":
+            rest = (1 - noise.new_tensor(t[1:-1]).view(-1, 1, 1, 1)) * noise[2::2] + cfg.sigma * noise[1::2]
+            return lambda x, p, k: p if k == last else torch.add(rest[k], p, alpha=t[k + 1])
+        if cfg.cfm_sampler == "euler":
+            return lambda x, p, k: p if k == last else x.add(p - x, alpha=(t[k + 1] - t[k]) / (1 - t[k]))
 
-        def update(x, p, k, noise):
-            if k == len(levels) - 2:
+        def update(x, p, k):
+            if k == last:
                 return p
-            if cfg.cfm_sampler == "euler":
-                return x + (t[k + 1] - t[k]) * (p - x) / (1 - t[k])
             eps, z0 = noise[2 * k + 1], noise[2 * k + 2]
-            if cfg.cfm_sampler == "literal_batch_ot":
-                z0 = z0[ot_plans([(z0.flatten(1), p.flatten(1))])[0]]        # pi(eps, X_pred_k) over the batch
+            z0 = z0[ot_plans([(z0.flatten(1), p.flatten(1))])[0]]            # pi(eps, X_pred_k) over the batch
             return cfm_perturb(z0, p, t[k + 1], cfg.sigma, eps)
         return update
 
@@ -1382,7 +1443,7 @@ class Point2PoseTracker:
     is one cloud and gives (J, 9), (3,). The first T-1 frames after reset fill the window: their poses
     are the initial history's (reset(pose), or N(0, I) drawn from generator as sample.py --init noise).
     frames: the window T1 <= T; n_points: the N clouds are sampled to (default: the model's N). The denoisers'
-    weights are copied at construction (`Point2Pose.sampler_params`): a model changed later needs a new tracker.
+    weights are copied at construction (`Point2Pose.sampler_plan`): a model changed later needs a new tracker.
     timed=True adds each stage's seconds (`bench_clock`) to .timings ("fps", "encoder", "denoiser")."""
 
     def __init__(self, model, method=None, steps=None, generator=None, batch=1, frames=None, n_points=None, timed=False):
@@ -1404,7 +1465,7 @@ class Point2PoseTracker:
             raise ValueError(f"batch must be an integer >= 1, got {batch!r}")
         # the tokens can be kept only where nothing turns the clouds per window (to_heading_frame)
         self.keep_tokens = not cfg.heading_frame or cfg.no_pose_point
-        self.params = None if self.plain else model.sampler_params()      # the weights as they are now
+        self.plan = None if self.plain else model.sampler_plan(self.method, self.steps)   # the weights as they are now
         self.timed, self.timings = timed, {"fps": 0.0, "encoder": 0.0, "denoiser": 0.0}
         self.reset()                                                      # draws nothing yet
 
@@ -1453,9 +1514,12 @@ class Point2PoseTracker:
         return P - centre[:, None], centre
 
     def _push(self, buf, new, s):
-        """buf (B, T, ...) with the new frames (b, ...) of streams s appended and the oldest dropped."""
+        """buf (B, T', ...) with the new frames (b, ...) of streams s appended and the oldest dropped; s None: all
+        streams (no index ops). buf None: zeros (B, T, ...) first."""
         if buf is None:
             buf = new.new_zeros(self.B, self.T, *new.shape[1:])
+        if s is None:
+            return torch.cat([buf[:, 1:], new[:, None]], 1)
         buf[s] = torch.cat([buf[s, 1:], new[:, None]], 1)
         return buf
 
@@ -1467,9 +1531,10 @@ class Point2PoseTracker:
         m, T = self.model, self.T
         single = torch.is_tensor(points) and points.dim() == 2
         clouds = [points] if single else list(points)
-        s = torch.arange(self.B) if streams is None else torch.as_tensor(streams, dtype=torch.long).flatten()
-        if len(clouds) != len(s) or (len(s) and (s.min() < 0 or s.max() >= self.B)) or len(s.unique()) != len(s):
-            raise ValueError(f"got {len(clouds)} clouds for streams {s.tolist()} of a tracker of batch {self.B}")
+        s = None if streams is None else torch.as_tensor(streams, dtype=torch.long).flatten()
+        idx = torch.arange(self.B) if s is None else s
+        if len(clouds) != len(idx) or (s is not None and len(s) and (s.min() < 0 or s.max() >= self.B or len(s.unique()) != len(s))):
+            raise ValueError(f"got {len(clouds)} clouds for streams {idx.tolist()} of a tracker of batch {self.B}")
         if self.history is None:                                          # N(0, I), stream by stream
             dev = next(m.parameters()).device
             self.history = Point2Pose._window_noise(m, self.B, T - 1, self.generator, dev).transpose(0, 1).contiguous()
@@ -1482,34 +1547,38 @@ class Point2PoseTracker:
             self.groups = {k: self._push(None if self.groups is None else self.groups[k], v, s) for k, v in groups.items()}
         if self.keep_tokens and not self.plain:
             self.tokens = self._push(self.tokens, m.point_encoder.frame_tokens(P, groups), s)
-        self.seen[s] += 1
-        out = self.history.new_empty(len(s), m.cfg.J, 9)
-        warm = self.seen[s] < T                                           # still filling the window
-        out[warm] = self.history[s[warm], self.seen[s[warm]] - 1]
-        r = s[~warm]
-        if len(r):
-            out[~warm] = self._predict(r, t0)
+        self.seen[idx] += 1
+        warm = self.seen[idx] < T                                         # still filling the window
+        if not warm.any():
+            out = self._predict(s, t0)
+        else:
+            out = self.history.new_empty(len(idx), m.cfg.J, 9)
+            out[warm] = self.history[idx[warm], self.seen[idx[warm]] - 1]
+            r = idx[~warm]
+            if len(r):
+                out[~warm] = self._predict(r, t0)
         return (out[0], centre[0]) if single else (out, centre)
 
     def _predict(self, r, t0):
-        """The next pose of the ready streams r (b,), pushed into their histories. -> (b, J, 9)."""
+        """The next pose of the ready streams r (b,) (None: all), pushed into their histories. -> (b, J, 9)."""
         m = self.model
-        clouds, history = self.clouds[r], self.history[r]                 # (b, T, N, 3), (b, T-1, J, 9)
+        rows = (lambda v: v) if r is None else (lambda v: v[r])
+        clouds, history = rows(self.clouds), rows(self.history)           # (b, T, N, 3), (b, T-1, J, 9)
         if self.plain:
             x = m.sample(clouds, history, generator=self.generator)
             self._stage("denoiser", t0)
-            self.history[r] = torch.cat([history[:, 1:], x[:, None]], 1)
+            self.history = self._push(self.history, x, r)
             return x
         points, hist, Rz = m.to_heading_frame(clouds, history)
         if self.keep_tokens:
-            f_px = m.encode(None, hist, tokens=self.tokens[r])
+            f_px = m.encode(None, hist, tokens=rows(self.tokens))
         else:
-            f_px = m.encode(points, hist, {k: v[r] for k, v in self.groups.items()})
+            f_px = m.encode(points, hist, {k: rows(v) for k, v in self.groups.items()})
         anchor = m.anchor(hist)
         t0 = self._stage("encoder", t0)
-        x = m._finish(m._sample(f_px, anchor, self.method, self.generator, self.steps, self.params), Rz, clouds)
+        x = m._finish(m._sample(f_px, anchor, self.generator, self.plan), Rz, clouds)
         self._stage("denoiser", t0)
-        self.history[r] = torch.cat([history[:, 1:], x[:, None]], 1)
+        self.history = self._push(self.history, x, r)
         return x
 
 # ----------------------------------------------------------------------------------------------------

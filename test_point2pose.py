@@ -357,10 +357,10 @@ def test_rotation_denoiser_residual_flag_adds_the_noisy_rotations():
     assert torch.equal(out[..., 3:], X[..., 3:])
 
 
-def test_denoiser_run_on_the_sampler_params_is_its_forward():
+def test_denoiser_run_on_the_sampler_plan_is_its_forward():
     model = Point2Pose(Point2PoseConfig(denoiser_blocks=2, rotation_residual=True, **SMALL))
     g = torch.Generator().manual_seed(0)
-    den, w = model.denoiser_R, model.sampler_params()["R"]
+    den, w = model.denoiser_R, model.sampler_plan("cfm", 2)["R"][0]
     x, e = torch.randn(3, 24, 6, generator=g), torch.randn(3, 24, 6, generator=g)
     ctx = torch.randn(3, 24, den.f_k[0].in_features, generator=g)
     with torch.no_grad():
