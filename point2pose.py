@@ -608,8 +608,9 @@ class STGCNBlock(nn.Module):
 
     def forward(self, x):                                                 # x (B, T, J, C_in)
         B, T, J, _ = x.shape
-        h = self.w(x).view(B, T, J, 3, -1)                                # X W_k: (B, T, J, 3, C)
-        h = torch.einsum("kij,btjkc->btic", self.A * self.importance, h)  # (B, T, J, C)
+        h = self.w(x).view(B * T, J * 3, -1)                              # X W_k: (BT, J*3, C), row 3j + k
+        A = (self.A * self.importance).permute(1, 2, 0).reshape(J, J * 3)  # A_k[i, j] at (i, 3j + k)
+        h = (A @ h).view(B, T, J, -1)                                     # sum_k (A_k * M_k) X W_k: (B, T, J, C)
         h = F.relu(h)                  # no LayerNorm: on 9 input channels it would erase the pose's scale
         p = F.pad(h, (0, 0, 0, 0, 1, 1))                                  # zero frames at both ends
         h = self.tcn(torch.cat([p[:, :-2], p[:, 1:-1], p[:, 2:]], -1))    # temporal conv, kernel 3
