@@ -232,7 +232,9 @@ def _fps(points, n):
 
 def _fps_numpy(pt, n):
     """farthest_point_sample's loop on the CPU for a few clouds, in numpy: the same arithmetic with less per-op
-    overhead than torch (the loop is n small ops; for many clouds torch is as fast). pt (3, B, N) -> (B, n)."""
+    overhead than torch (the loop is n small ops; for many clouds torch is as fast). pt (3, B, N) -> (B, n).
+    One cloud takes its centre by a slice, and the ufuncs are called directly (np.sum's wrapper and a fancy
+    index cost more than the arithmetic at these sizes)."""
     pt = np.ascontiguousarray(pt)
     _, B, N = pt.shape
     rows = np.arange(B)
@@ -242,9 +244,10 @@ def _fps_numpy(pt, n):
     diff, d = np.empty_like(pt), np.empty_like(dist)
     for k in range(n):
         idx[:, k] = far
-        np.subtract(pt, pt[:, rows, far][:, :, None], out=diff)          # (3, B, N) minus the last centre
+        centre = pt[:, :, far[0], None] if B == 1 else pt[:, rows, far][:, :, None]   # (3, B, 1)
+        np.subtract(pt, centre, out=diff)                                 # (3, B, N) minus the last centre
         np.square(diff, out=diff)
-        np.sum(diff, 0, out=d)
+        np.add.reduce(diff, 0, out=d)
         np.minimum(dist, d, out=dist)
         far = dist.argmax(1)                                              # first maximal index on ties
     return idx
@@ -405,6 +408,50 @@ def maxpool(x, dim):
     return x.amax(dim)
 
 
+def attend(x, k, w, n_head):
+    """AttnBlock's forward on its `AttnBlock.params` w (matrices (in, out)): x (B, L, d), k = V (B, heads, S,
+    d/heads) -> (B, L, d). The one implementation of the block. Plain functions on gathered tensors because at
+    B = 1 a module call and its attribute look-ups cost a good part of a (24, 128) x (128, 128) matmul; the
+    sampler passes the matrices made contiguous once (`Point2Pose.sampler_plan`), a faster layout for MKL's
+    small matmuls than the transposed view of the weight."""
+    ln_q_w, ln_q_b, q_w, q_b, p_w, p_b, ln_2_w, ln_2_b, m1_w, m1_b, m2_w, m2_b = w
+    B, L, d = x.shape
+    x = x.reshape(B * L, d)
+    q = torch.addmm(q_b, F.layer_norm(x, (d,), ln_q_w, ln_q_b), q_w).view(B, L, n_head, -1).transpose(1, 2)
+    a = F.scaled_dot_product_attention(q, k, k)                            # Softmax(QK^T / sqrt(d_k)) V, V=K
+    x = x + torch.addmm(p_b, a.transpose(1, 2).reshape(B * L, d), p_w)
+    h = F.relu(torch.addmm(m1_b, F.layer_norm(x, (d,), ln_2_w, ln_2_b), m1_w))
+    return (x + torch.addmm(m2_b, h, m2_w)).view(B, L, d)
+
+
+def fold_keys(k, w):
+    """The key side of `attend` folded into its query and output matmuls, for queries that share the keys k
+    (..., heads, S, d_k) of one context (the sampler's levels): with w's f^Q = (W^Q, b^Q), proj = (W^P, b^P),
+        M = W^Q_h k_h^T / sqrt(d_k) (..., d, heads*S),  c = b^Q_h k_h^T / sqrt(d_k) (..., 1, heads*S),
+        V = k_h W^P_h (..., heads*S, d),  so that  Attn(h) W^P = Softmax_h(h M + c) V  for h = LN(x):
+    the same function, the product taken in the other order. M^T and V are one matmul per head; both are
+    made contiguous, the layout of the fast small matmul. -> (M, c, V)."""
+    q_w, q_b, p_w = w[2], w[3], w[4]
+    *lead, heads, S, d_k = k.shape
+    d = q_w.shape[0]
+    W = torch.cat([q_w.view(d, heads, d_k).permute(1, 2, 0) * d_k ** -0.5, p_w.view(heads, d_k, d)], -1)   # (heads, d_k, 2d)
+    MV = torch.bmm(k.movedim(-3, 0).reshape(heads, -1, d_k), W)            # (heads, N*S, 2d)
+    MV = MV.view(heads, *lead, S, 2 * d).movedim(0, -3).flatten(-3, -2)    # (..., heads*S, 2d)
+    c = (k @ (q_b.view(heads, d_k, 1) * d_k ** -0.5)).flatten(-3).unsqueeze(-2)   # (..., 1, heads*S)
+    return MV[..., :d].transpose(-1, -2).contiguous(), c, MV[..., d:].contiguous()
+
+
+def attend_folded(x, f, w, n_head):
+    """`attend` of x (B, L, d) on its keys folded by `fold_keys` (f = (M, c, V), each with batch dim B)."""
+    ln_q_w, ln_q_b, _, _, _, p_b, ln_2_w, ln_2_b, m1_w, m1_b, m2_w, m2_b = w
+    M, c, V = f
+    B, L, d = x.shape
+    s = torch.baddbmm(c, F.layer_norm(x, (d,), ln_q_w, ln_q_b), M)         # (B, L, heads*S) scores
+    x = (torch.baddbmm(x, torch.softmax(s.view(B, L, n_head, -1), -1).view(B, L, -1), V) + p_b).view(B * L, d)
+    h = F.relu(torch.addmm(m1_b, F.layer_norm(x, (d,), ln_2_w, ln_2_b), m1_w))
+    return (x + torch.addmm(m2_b, h, m2_w)).view(B, L, d)
+
+
 class AttnBlock(nn.Module):
     """eq:attention as a pre-norm transformer block: Attn(f^Q(x), f^K(c), f^K(c)) + x, then an MLP + x.
 
@@ -421,18 +468,19 @@ class AttnBlock(nn.Module):
         self.mlp = mlp(d, 2 * d, d)
 
     def keys(self, ctx):
-        """K = V = f^K(LN(ctx)): ctx (B, S, d_ctx) -> (B, heads, S, d/heads)."""
-        return self.f_k(self.ln_c(ctx)).view(*ctx.shape[:2], self.n_head, -1).transpose(1, 2)
+        """K = V = f^K(LN(ctx)): ctx (..., S, d_ctx) -> (..., heads, S, d/heads)."""
+        return self.f_k(self.ln_c(ctx)).unflatten(-1, (self.n_head, -1)).transpose(-3, -2)
+
+    def params(self):
+        """The tensors `attend` reads, in its order, matrices as (in, out) views (LayerNorms at the default eps)."""
+        return (self.ln_q.weight, self.ln_q.bias, self.f_q.weight.t(), self.f_q.bias, self.proj.weight.t(), self.proj.bias,
+                self.ln_2.weight, self.ln_2.bias, self.mlp[0].weight.t(), self.mlp[0].bias, self.mlp[2].weight.t(),
+                self.mlp[2].bias)
 
     def forward(self, x, ctx=None, k=None):                               # x (B, L, d), ctx (B, S, d_ctx)
         """k: `keys(ctx)` computed once for a ctx that many calls share (then ctx is not read)."""
-        B, L, d = x.shape
-        h = self.ln_q(x)
-        q = self.f_q(h).view(B, L, self.n_head, -1).transpose(1, 2)        # (B, heads, L, d/heads)
-        k = self.keys(h if ctx is None else ctx) if k is None else k
-        a = F.scaled_dot_product_attention(q, k, k)                        # Softmax(QK^T / sqrt(d_k)) V, V=K
-        x = x + self.proj(a.transpose(1, 2).reshape(B, L, d))
-        return x + self.mlp(self.ln_2(x))
+        k = self.keys(self.ln_q(x) if ctx is None else ctx) if k is None else k
+        return attend(x, k, self.params(), self.n_head)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -564,8 +612,9 @@ class STGCNBlock(nn.Module):
 
     def forward(self, x):                                                 # x (B, T, J, C_in)
         B, T, J, _ = x.shape
-        h = self.w(x).view(B, T, J, 3, -1)                                # X W_k: (B, T, J, 3, C)
-        h = torch.einsum("kij,btjkc->btic", self.A * self.importance, h)  # (B, T, J, C)
+        h = self.w(x).view(B * T, J * 3, -1)                              # X W_k: (BT, J*3, C), row 3j + k
+        A = (self.A * self.importance).permute(1, 2, 0).reshape(J, J * 3)  # A_k[i, j] at (i, 3j + k)
+        h = (A @ h).view(B, T, J, -1)                                     # sum_k (A_k * M_k) X W_k: (B, T, J, C)
         h = F.relu(h)                  # no LayerNorm: on 9 input channels it would erase the pose's scale
         p = F.pad(h, (0, 0, 0, 0, 1, 1))                                  # zero frames at both ends
         h = self.tcn(torch.cat([p[:, :-2], p[:, 1:-1], p[:, 2:]], -1))    # temporal conv, kernel 3
@@ -617,25 +666,44 @@ class Denoiser(nn.Module):
     def __init__(self, cfg, d_x, d_ctx, residual):
         super().__init__()
         d = cfg.d_denoiser
-        self.residual = residual
+        self.residual, self.n_head = residual, cfg.n_head
         self.f_q = mlp(d_x + 6, d, d)
         self.f_k = mlp(d_ctx, d, d)
         self.pos = nn.Parameter(torch.randn(cfg.J, d))
         self.blocks = nn.ModuleList(AttnBlock(d, cfg.n_head) for _ in range(cfg.denoiser_blocks))
         self.f_w = nn.Sequential(nn.LayerNorm(d), mlp(d, d, d_x))
 
-    def forward(self, x_noisy, ctx, e, keys=None, query_e=None):  # (B, J, d_x), (B, J, d_ctx), (B, J, 6)
-        """keys: `keys(ctx)` (then ctx is not read); query_e: `query_e(e)` (then e is not read). The sampler
-        computes both once for all its levels: the same function with the first layers' matmuls split."""
-        if query_e is None:
-            h = self.f_q(torch.cat([x_noisy, e], -1)) + self.pos
-        else:
-            W = self.f_q[0].weight
-            h = self.f_q[2](F.relu(F.linear(x_noisy, W[:, :x_noisy.shape[-1]]) + query_e)) + self.pos
-        for block, k in zip(self.blocks, self.keys(ctx) if keys is None else keys):
+    def forward(self, x_noisy, ctx, e):                                 # (B, J, d_x), (B, J, d_ctx), (B, J, 6)
+        h = self.f_q(torch.cat([x_noisy, e], -1)) + self.pos
+        for block, k in zip(self.blocks, self.keys(ctx)):
             h = block(h, k=k)
         out = self.f_w(h)
         return x_noisy + out if self.residual else out
+
+    def params(self):
+        """The tensors `run` reads (see `attend`), matrices as (in, out) views: the x_noisy part of f^Q's first
+        layer, f^Q's second layer with the positional vectors added to its bias, each block's
+        `AttnBlock.params`, then f^W."""
+        q1, q2, ln, w1, w2 = self.f_q[0], self.f_q[2], self.f_w[0], self.f_w[1][0], self.f_w[1][2]
+        return (q1.weight[:, :w2.out_features].t(), q2.weight.t(), q2.bias + self.pos, [b.params() for b in self.blocks],
+                ln.weight, ln.bias, w1.weight.t(), w1.bias, w2.weight.t(), w2.bias)
+
+    def run(self, x_noisy, query_e, keys, w):
+        """forward from query_e = `query_e(e)`, w = `params()` and keys = `keys(ctx)` or `fold(keys(ctx), w)`, which
+        the sampler computes once for all its levels: the same function with f^Q's first matmul split (and the
+        keys, if folded, taken into the attention's matmuls: `fold_keys`). -> (B, J, d_x)."""
+        q1_w, q2_w, q2_b, blocks, ln_w, ln_b, w1_w, w1_b, w2_w, w2_b = w
+        B, J, d_x = x_noisy.shape
+        h = torch.matmul(F.relu(torch.matmul(x_noisy, q1_w) + query_e), q2_w) + q2_b   # (B, J, d)
+        for wb, k in zip(blocks, keys):
+            h = attend_folded(h, k, wb, self.n_head) if isinstance(k, tuple) else attend(h, k, wb, self.n_head)
+        h = F.layer_norm(h.view(B * J, -1), h.shape[-1:], ln_w, ln_b)
+        out = torch.addmm(w2_b, F.relu(torch.addmm(w1_b, h, w1_w)), w2_w).view(B, J, d_x)
+        return x_noisy + out if self.residual else out
+
+    def fold(self, keys, w):
+        """`fold_keys` of each block's keys (`keys`) on its params (w: `params()`)."""
+        return [fold_keys(k, wb) for k, wb in zip(keys, w[3])]
 
     def keys(self, ctx, first=None):
         """Every block's K = V of ctx (B, J, d_ctx); first: the first layer of f^K already applied (pre-ReLU)."""
@@ -677,11 +745,19 @@ def ddim_step(x_i, x0_pred, abar_i, abar_prev, eta, noise):
         eps_i  = (x_i - sqrt(abar_i) x0_pred) / sqrt(1 - abar_i)
         sigma  = eta * sqrt((1 - abar_prev)(abar_prev - abar_i) / (abar_prev (1 - abar_i)))
         x_prev = sqrt(abar_prev) x0_pred + sqrt(1 - abar_prev - sigma^2) eps_i + sigma * noise
-    eta = 1 is the sigma_t the paper writes; eta = 0 is deterministic DDIM. abar_* are floats or tensors."""
+    eta = 1 is the sigma_t the paper writes; eta = 0 is deterministic DDIM. abar_* are floats or tensors.
+    The sampler takes the same scalars (`ddim_coefficients`) once for all its steps (`Point2Pose._stepper`)."""
     abar_i, abar_prev = torch.as_tensor(abar_i, dtype=x_i.dtype), torch.as_tensor(abar_prev, dtype=x_i.dtype)
-    eps_i = (x_i - abar_i.sqrt() * x0_pred) / (1 - abar_i).sqrt()
+    sqrt_abar_i, sqrt_1m_abar_i, sqrt_abar_prev, c_eps, sigma = ddim_coefficients(abar_i, abar_prev, eta)
+    eps_i = (x_i - sqrt_abar_i * x0_pred) / sqrt_1m_abar_i
+    return sqrt_abar_prev * x0_pred + c_eps * eps_i + sigma * noise
+
+
+def ddim_coefficients(abar_i, abar_prev, eta):
+    """ddim_step's scalars (sqrt(abar_i), sqrt(1 - abar_i), sqrt(abar_prev), sqrt(1 - abar_prev - sigma^2),
+    sigma) from tensors abar_i, abar_prev of any one shape (the sampler's: all its steps at once)."""
     sigma = eta * ((1 - abar_prev) * (abar_prev - abar_i) / (abar_prev * (1 - abar_i))).clamp(min=0).sqrt()
-    return abar_prev.sqrt() * x0_pred + (1 - abar_prev - sigma ** 2).clamp(min=0).sqrt() * eps_i + sigma * noise
+    return abar_i.sqrt(), (1 - abar_i).sqrt(), abar_prev.sqrt(), (1 - abar_prev - sigma ** 2).clamp(min=0).sqrt(), sigma
 
 
 def _lap(C):
@@ -951,29 +1027,15 @@ class Point2Pose(nn.Module):
         r_pred = skip[..., 3:] + self.denoiser_R(x_noisy[..., 3:], torch.cat([j_pred, f_px], -1), e)
         return torch.cat([j_pred, r_pred], -1)
 
-    def _prepare(self, f_px, anchor, levels):
-        """What `denoise` computes from F_px, the anchor and the level alone, once for all of a window's levels
-        (a list of numbers): the gated skip, the coordinate denoiser's keys, the F_px part of the rotation
-        denoiser's context layer and each level's embedding term. -> a dict for `_denoise_prepared`."""
-        e = embeddings(to_device(torch.tensor(levels, dtype=torch.float32), f_px.device), self.cfg.J)   # (L, J, 6)
+    def _prepare(self, f_px, anchor):
+        """What `denoise` computes from F_px and the anchor alone, once for all of a window's levels: the gated
+        skip, the keys of the coordinate denoiser (or the joint one) and the F_px part of the rotation
+        denoiser's context layer (B, J, d). -> a dict for `_sample`."""
         prep = {"skip": None if anchor is None else self.gate_weight(f_px) * anchor}
         if self.cfg.joint_denoiser:
-            return {**prep, "X": self.denoiser_X.keys(f_px), "eX": self.denoiser_X.query_e(e)}
+            return {**prep, "X": self.denoiser_X.keys(f_px)}
         k1 = self.denoiser_R.f_k[0]
-        return {**prep, "J": self.denoiser_J.keys(f_px), "eJ": self.denoiser_J.query_e(e), "eR": self.denoiser_R.query_e(e),
-                "R": F.linear(f_px, k1.weight[:, 3:], k1.bias)}            # (B, J, d)
-
-    def _denoise_prepared(self, x_noisy, prep, level):
-        """`denoise` of x_noisy (B, J, 9) at the level-th of `_prepare`'s levels; equal to it up to float rounding."""
-        skip = prep["skip"]
-        if self.cfg.joint_denoiser:
-            out = self.denoiser_X(x_noisy, None, None, prep["X"], prep["eX"][level])
-            return out if skip is None else skip + out
-        j = self.denoiser_J(x_noisy[..., :3], None, None, prep["J"], prep["eJ"][level])
-        j_pred = j if skip is None else skip[..., :3] + j
-        keys = self.denoiser_R.keys(None, F.linear(j_pred, self.denoiser_R.f_k[0].weight[:, :3]) + prep["R"])
-        r = self.denoiser_R(x_noisy[..., 3:], None, None, keys, prep["eR"][level])
-        return torch.cat([j_pred, r if skip is None else skip[..., 3:] + r], -1)
+        return {**prep, "J": self.denoiser_J.keys(f_px), "R": F.linear(f_px, k1.weight[:, 3:], k1.bias)}
 
     def gate_weight(self, f_px):
         """history_residual's gate g = sigmoid(5 Linear(F_px)) (B, J, 1); the factor 5 lets the gate open fully,
@@ -1090,7 +1152,7 @@ class Point2Pose(nn.Module):
 
         DM: X_I ~ N(0, I); for i = I..1 (or a DDIM subsequence of `steps` levels) X_pred_i = denoise(X_i),
         X_{i-1} = ddim_step(...); returns X_pred at the last step. The algorithm runs the J chain to the end
-        and then the R chain; the J chain never reads R, so running them side by side is the same.
+        and then the R chain, as `_sample` does (the R chain's contexts then pass f^K for all levels at once).
         OT-CFM: X_0 ~ N(0, I); for i = 0..I-1, X_pred_i = denoise(X_i) and
         "literal":          X_{i+1} = Perturb_OT-CFM(X_pred_i, i+1), fresh noise, each window on its own;
         "literal_batch_ot": the same with the fresh noise OT-paired with the whole batch's X_pred_i;
@@ -1116,7 +1178,8 @@ class Point2Pose(nn.Module):
         inputs, history, _ = self.check_inputs(points, history)
         groups = self.group_frames(inputs)                                # distances only: before the turn
         points, history, Rz = self.to_heading_frame(inputs, history)
-        x = self._sample(self.encode(points, history, groups), self.anchor(history), method, generator, steps)
+        plan = self.sampler_plan(method, steps)
+        x = self._sample(self.encode(points, history, groups), self.anchor(history), generator, plan)
         return self._finish(x, Rz, inputs)
 
     def _finish(self, x, Rz, inputs):
@@ -1133,37 +1196,109 @@ class Point2Pose(nn.Module):
         change nothing in them (in one (B, J, 9) call a row's values can change with B)."""
         return torch.stack([torch.randn(n, self.cfg.J, 9, generator=generator, device=device) for _ in range(B)], 1)
 
-    def _sample(self, f_px, anchor, method, generator, steps):
-        """The sampler of `sample` from F_px (B, J, k_px) and the anchor (B, J, 9) or None -> X_pred (B, J, 9)."""
+    @torch.no_grad()
+    def sampler_plan(self, method, steps):
+        """What the sampler takes from the weights and the levels alone, for `_sample`: the levels, the step's
+        scalars (DM: `ddim_coefficients` per step; OT-CFM: t = i/I per level), and per denoiser its
+        `Denoiser.params` with every tensor contiguous (matrices (in, out), the faster layout for MKL's small
+        matmuls: see `attend`) and its [e_i; e_J] term of every level (L, J, d). A tracker makes one plan (the
+        weights as they are then); `sample` makes one per call."""
         cfg = self.cfg
+        if method == "dm":
+            levels = torch.linspace(cfg.I, 0, steps + 1).round().long().tolist()
+            c = ddim_coefficients(self.abar[levels[:-1]], self.abar[levels[1:]], cfg.eta)
+            coef = list(zip(*(v.tolist() for v in c)))                      # per step, 5 numbers
+        else:
+            levels = [k * cfg.I / steps for k in range(steps)] + [cfg.I]
+            coef = [i / cfg.I for i in levels]
+        e = embeddings(to_device(torch.tensor(levels[:-1], dtype=torch.float32), self.abar.device), cfg.J)   # (L, J, 6)
+
+        def copy(w):
+            return [copy(v) for v in w] if isinstance(w, (list, tuple)) else w.detach().contiguous()
+        plan = {"method": method, "levels": levels, "coef": coef}
+        for name in ("X",) if cfg.joint_denoiser else ("J", "R"):
+            den = getattr(self, "denoiser_" + name)
+            plan[name] = copy(den.params()), den.query_e(e)
+        return plan
+
+    def _sample(self, f_px, anchor, generator, plan):
+        """The sampler of `sample` from F_px (B, J, k_px) and the anchor (B, J, 9) or None -> X_pred (B, J, 9),
+        on a `sampler_plan`. The J chain runs to its end first; then the R chain's contexts [J_pred_i; F_px] of
+        all levels pass f^K (`_rotation_keys`), and the R chain runs. The keys of one context shared by all
+        levels (J's, or X's) are folded (`fold_keys`); the R keys, one set per level, are not: folding costs
+        more than it saves when each set serves a single query."""
+        cfg, steps = self.cfg, len(plan["levels"]) - 1
         B, dev = f_px.shape[0], f_px.device
         if cfg.regression:
             return self.denoise(torch.zeros(B, cfg.J, 9, device=dev), f_px, 0, anchor)
         # X_I or X_0, then DM: one noise per step; literal OT-CFM: eps and Z_0 at each level but the last
-        n = 1 + steps if method == "dm" else 1 if cfg.cfm_sampler == "euler" else 2 * steps - 1
-        noise = iter(self._window_noise(B, n, generator, dev))           # (B, J, 9) per next()
-        x = next(noise)
-        if method == "dm":
-            levels = torch.linspace(cfg.I, 0, steps + 1).round().long().tolist()
-            prep = self._prepare(f_px, anchor, levels[:-1])
-            for k, (i, i_prev) in enumerate(zip(levels[:-1], levels[1:])):
-                x0_pred = self._denoise_prepared(x, prep, k)
-                x = ddim_step(x, x0_pred, self.abar[i], self.abar[i_prev], cfg.eta, next(noise))
-            return x
-        levels = [k * cfg.I / steps for k in range(steps)] + [cfg.I]
-        prep = self._prepare(f_px, anchor, levels[:-1])
-        for k, (i, i_next) in enumerate(zip(levels[:-1], levels[1:])):
-            x1_pred = self._denoise_prepared(x, prep, k)
-            if i_next == cfg.I:
-                return x1_pred
-            t, t_next = i / cfg.I, i_next / cfg.I
-            if cfg.cfm_sampler == "euler":
-                x = x + (t_next - t) * (x1_pred - x) / (1 - t)
-            else:
-                eps, z0 = next(noise), next(noise)
-                if cfg.cfm_sampler == "literal_batch_ot":
-                    z0 = self._ot_noise(x1_pred, eps=z0)                  # pi(eps, X_pred_i) over the batch
-                x = cfm_perturb(z0, x1_pred, t_next, cfg.sigma, eps)
+        n = 1 + steps if plan["method"] == "dm" else 1 if cfg.cfm_sampler == "euler" else 2 * steps - 1
+        noise = self._window_noise(B, n, generator, dev)                  # (n, B, J, 9)
+        prep = self._prepare(f_px, anchor)
+        if cfg.joint_denoiser:
+            (w, e), f = plan["X"], self.denoiser_X.fold(prep["X"], plan["X"][0])
+            return self._chain(self.denoiser_X, w, e, lambda k: f, self._stepper(plan, noise), noise, prep["skip"])[1]
+        s = prep["skip"]
+        s_j, s_r = (None, None) if s is None else (s[..., :3], s[..., 3:])
+        (w, e), f = plan["J"], self.denoiser_J.fold(prep["J"], plan["J"][0])
+        j_pred, x_j = self._chain(self.denoiser_J, w, e, lambda k: f, self._stepper(plan, noise[..., :3]), noise[..., :3], s_j)
+        (w, e), keys = plan["R"], self._rotation_keys(j_pred, prep["R"])
+        _, x_r = self._chain(self.denoiser_R, w, e, keys, self._stepper(plan, noise[..., 3:]), noise[..., 3:], s_r)
+        return torch.cat([x_j, x_r], -1)
+
+    def _rotation_keys(self, j_pred, ctx_f_px):
+        """keys(k): the R denoiser's keys (`Denoiser.keys`) at level k from its context [J_pred_k; F_px], with
+        j_pred (L, B, J, 3) and ctx_f_px the F_px part of f^K's first layer (B, J, d). Levels pass f^K together,
+        as many as keep a batch near 2^20 values (at B = 1 all of them, where the per-op overhead is the cost;
+        at large B one at a time), each batch when its first level is asked for (k in order)."""
+        den, n, done = self.denoiser_R, max(1, 2 ** 20 // ctx_f_px.numel()), {}
+
+        def keys(k):
+            if k not in done:
+                done.clear()
+                first = F.linear(j_pred[k:k + n], den.f_k[0].weight[:, :3]) + ctx_f_px   # (n, B, J, d)
+                batch = den.keys(None, first)                               # per block (n, B, heads, J, d/heads)
+                done.update({k + i: [kb[i] for kb in batch] for i in range(len(first))})
+            return done[k]
+        return keys
+
+    def _chain(self, den, w, query_e, keys, update, noise, skip):
+        """One denoiser's chain from its first noise: at each level k, den.run on its params w, query_e[k] and
+        keys(k), plus the skip (or None), then `update` (`_stepper`) to the next level. noise (n, B, J, c) ->
+        predictions (L, B, J, c), output."""
+        x, preds = noise[0], []
+        for k in range(len(query_e)):
+            p = den.run(x, query_e[k], keys(k), w)
+            preds.append(p if skip is None else skip + p)
+            x = update(x, preds[-1], k)
+        return torch.stack(preds), x
+
+    def _stepper(self, plan, noise):
+        """update(x_k, X_pred_k, k) -> x_{k+1} for one chain with draws noise (n, B, J, c), in few ops: the noise
+        terms are formed for all levels at once. DM: ddim_step, as x_pred * sqrt(abar_prev) + sigma noise +
+        (x_k - sqrt(abar_k) x_pred) * c_eps / sqrt(1 - abar_k). OT-CFM "literal": Perturb_OT-CFM(X_pred_k, k+1)
+        = t X_pred + ((1 - t) Z_0 + sigma eps) with the chain's next eps and Z_0; "literal_batch_ot": that Z_0
+        OT-paired with the batch's X_pred_k (`ot_pair`, per chain as `_ot_noise` pairs J and R apart);
+        "euler": the ODE step. OT-CFM's last level returns X_pred."""
+        cfg, coef, last = self.cfg, plan["coef"], len(plan["levels"]) - 2
+        if plan["method"] == "dm":
+            sn = noise[1:] * noise.new_tensor([c[4] for c in coef]).view(-1, 1, 1, 1)   # sigma * noise per step
+            return lambda x, p, k: torch.add(sn[k], p, alpha=coef[k][2]).add_(
+                torch.sub(x, p, alpha=coef[k][0]), alpha=coef[k][3] / coef[k][1])
+        t = coef
+        if cfg.cfm_sampler == "literal":
+            rest = (1 - noise.new_tensor(t[1:-1]).view(-1, 1, 1, 1)) * noise[2::2] + cfg.sigma * noise[1::2]
+            return lambda x, p, k: p if k == last else torch.add(rest[k], p, alpha=t[k + 1])
+        if cfg.cfm_sampler == "euler":
+            return lambda x, p, k: p if k == last else x.add(p - x, alpha=(t[k + 1] - t[k]) / (1 - t[k]))
+
+        def update(x, p, k):
+            if k == last:
+                return p
+            eps, z0 = noise[2 * k + 1], noise[2 * k + 2]
+            z0 = z0[ot_plans([(z0.flatten(1), p.flatten(1))])[0]]            # pi(eps, X_pred_k) over the batch
+            return cfm_perturb(z0, p, t[k + 1], cfg.sigma, eps)
+        return update
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -1329,7 +1464,8 @@ class Point2PoseTracker:
     and returns (B, J, 9) poses and (B, 3) centres; streams (indices) advances only those. A 2-D points
     is one cloud and gives (J, 9), (3,). The first T-1 frames after reset fill the window: their poses
     are the initial history's (reset(pose), or N(0, I) drawn from generator as sample.py --init noise).
-    frames: the window T1 <= T; n_points: the N clouds are sampled to (default: the model's N).
+    frames: the window T1 <= T; n_points: the N clouds are sampled to (default: the model's N). The denoisers'
+    weights are copied at construction (`Point2Pose.sampler_plan`): a model changed later needs a new tracker.
     timed=True adds each stage's seconds (`bench_clock`) to .timings ("fps", "encoder", "denoiser")."""
 
     def __init__(self, model, method=None, steps=None, generator=None, batch=1, frames=None, n_points=None, timed=False):
@@ -1351,6 +1487,7 @@ class Point2PoseTracker:
             raise ValueError(f"batch must be an integer >= 1, got {batch!r}")
         # the tokens can be kept only where nothing turns the clouds per window (to_heading_frame)
         self.keep_tokens = not cfg.heading_frame or cfg.no_pose_point
+        self.plan = None if self.plain else model.sampler_plan(self.method, self.steps)   # the weights as they are now
         self.timed, self.timings = timed, {"fps": 0.0, "encoder": 0.0, "denoiser": 0.0}
         self.reset()                                                      # draws nothing yet
 
@@ -1399,9 +1536,12 @@ class Point2PoseTracker:
         return P - centre[:, None], centre
 
     def _push(self, buf, new, s):
-        """buf (B, T, ...) with the new frames (b, ...) of streams s appended and the oldest dropped."""
+        """buf (B, T', ...) with the new frames (b, ...) of streams s appended and the oldest dropped; s None: all
+        streams (no index ops). buf None: zeros (B, T, ...) first."""
         if buf is None:
             buf = new.new_zeros(self.B, self.T, *new.shape[1:])
+        if s is None:
+            return torch.cat([buf[:, 1:], new[:, None]], 1)
         buf[s] = torch.cat([buf[s, 1:], new[:, None]], 1)
         return buf
 
@@ -1413,9 +1553,10 @@ class Point2PoseTracker:
         m, T = self.model, self.T
         single = torch.is_tensor(points) and points.dim() == 2
         clouds = [points] if single else list(points)
-        s = torch.arange(self.B) if streams is None else torch.as_tensor(streams, dtype=torch.long).flatten()
-        if len(clouds) != len(s) or (len(s) and (s.min() < 0 or s.max() >= self.B)) or len(s.unique()) != len(s):
-            raise ValueError(f"got {len(clouds)} clouds for streams {s.tolist()} of a tracker of batch {self.B}")
+        s = None if streams is None else torch.as_tensor(streams, dtype=torch.long).flatten()
+        idx = torch.arange(self.B) if s is None else s
+        if len(clouds) != len(idx) or (s is not None and len(s) and (s.min() < 0 or s.max() >= self.B or len(s.unique()) != len(s))):
+            raise ValueError(f"got {len(clouds)} clouds for streams {idx.tolist()} of a tracker of batch {self.B}")
         if self.history is None:                                          # N(0, I), stream by stream
             dev = next(m.parameters()).device
             self.history = Point2Pose._window_noise(m, self.B, T - 1, self.generator, dev).transpose(0, 1).contiguous()
@@ -1428,34 +1569,38 @@ class Point2PoseTracker:
             self.groups = {k: self._push(None if self.groups is None else self.groups[k], v, s) for k, v in groups.items()}
         if self.keep_tokens and not self.plain:
             self.tokens = self._push(self.tokens, m.point_encoder.frame_tokens(P, groups), s)
-        self.seen[s] += 1
-        out = self.history.new_empty(len(s), m.cfg.J, 9)
-        warm = self.seen[s] < T                                           # still filling the window
-        out[warm] = self.history[s[warm], self.seen[s[warm]] - 1]
-        r = s[~warm]
-        if len(r):
-            out[~warm] = self._predict(r, t0)
+        self.seen[idx] += 1
+        warm = self.seen[idx] < T                                         # still filling the window
+        if not warm.any():
+            out = self._predict(s, t0)
+        else:
+            out = self.history.new_empty(len(idx), m.cfg.J, 9)
+            out[warm] = self.history[idx[warm], self.seen[idx[warm]] - 1]
+            r = idx[~warm]
+            if len(r):
+                out[~warm] = self._predict(r, t0)
         return (out[0], centre[0]) if single else (out, centre)
 
     def _predict(self, r, t0):
-        """The next pose of the ready streams r (b,), pushed into their histories. -> (b, J, 9)."""
+        """The next pose of the ready streams r (b,) (None: all), pushed into their histories. -> (b, J, 9)."""
         m = self.model
-        clouds, history = self.clouds[r], self.history[r]                 # (b, T, N, 3), (b, T-1, J, 9)
+        rows = (lambda v: v) if r is None else (lambda v: v[r])
+        clouds, history = rows(self.clouds), rows(self.history)           # (b, T, N, 3), (b, T-1, J, 9)
         if self.plain:
             x = m.sample(clouds, history, generator=self.generator)
             self._stage("denoiser", t0)
-            self.history[r] = torch.cat([history[:, 1:], x[:, None]], 1)
+            self.history = self._push(self.history, x, r)
             return x
         points, hist, Rz = m.to_heading_frame(clouds, history)
         if self.keep_tokens:
-            f_px = m.encode(None, hist, tokens=self.tokens[r])
+            f_px = m.encode(None, hist, tokens=rows(self.tokens))
         else:
-            f_px = m.encode(points, hist, {k: v[r] for k, v in self.groups.items()})
+            f_px = m.encode(points, hist, {k: rows(v) for k, v in self.groups.items()})
         anchor = m.anchor(hist)
         t0 = self._stage("encoder", t0)
-        x = m._finish(m._sample(f_px, anchor, self.method, self.generator, self.steps), Rz, clouds)
+        x = m._finish(m._sample(f_px, anchor, self.generator, self.plan), Rz, clouds)
         self._stage("denoiser", t0)
-        self.history[r] = torch.cat([history[:, 1:], x[:, None]], 1)
+        self.history = self._push(self.history, x, r)
         return x
 
 # ----------------------------------------------------------------------------------------------------
