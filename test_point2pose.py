@@ -1453,8 +1453,10 @@ def test_nan_loss_stops_and_keeps_last_good(tmp_path, data_root, monkeypatch):
 
 
 def test_benches(trained, data_root, capsys):
-    r = train.main(["--bench", "--bench-steps", "1", "--peak-size", "256", "--device", "cpu", *TINY])
+    r = train.main(["--bench", "--bench-steps", "1", "--peak-size", "256", "--device", "cpu", "--profile", "5", *TINY])
     assert r["gflop_per_step"] > 0 and r["peak_gflops"] > 0 and "GFLOP/s" in capsys.readouterr().out
+    top = [ms for _, ms in r["profile_top"]]  # the profile: 5 ops, the largest first, a share of products
+    assert len(top) == 5 and top == sorted(top, reverse=True) and 0 < r["profile_matmul_share"] < 1
     r = sample.main(["--bench", "--ckpt", str(trained / "best.pt"), "--data-root", data_root, "--bench-frames", "4"])
     assert set(r["bench"]) == {"dm", "cfm"} and r["bench"]["cfm"]["stream_fps"] > 0
 

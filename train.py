@@ -100,7 +100,33 @@ def matmul_peak(device, n=2048, reps=5):
     return 2 * n ** 3 / min(time_call(lambda: a @ b, device, min_time=0, min_runs=reps)) / 1e9
 
 
-def bench(cfg, device, steps, peak_size=2048):
+MATMUL_OPS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::matmul", "aten::linear",
+              "aten::convolution")  # the ops the matmul peak speaks for
+
+
+def profile_steps(one_step, steps, rows):
+    """--profile: torch.profiler over `steps` training steps; prints the `rows` ops with the most self time and
+    the share of it spent in matrix products, the only ops the matmul peak can be reached by."""
+    from torch.profiler import ProfilerActivity, profile
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if torch.cuda.is_available() else [])
+    with profile(activities=activities) as prof:
+        for _ in range(steps):
+            one_step()
+    ops = [e for e in prof.key_averages() if e.self_cpu_time_total > 0]
+    total = sum(e.self_cpu_time_total for e in ops)
+    ops.sort(key=lambda e: -e.self_cpu_time_total)
+    print(f"profile: {steps} steps, {total / 1e3 / steps:.1f} ms of op self time per step; the {rows} largest:")
+    print(f"  {'op':<40}{'self ms/step':>14}{'share':>8}{'calls/step':>12}")
+    for e in ops[:rows]:
+        print(f"  {e.key[:39]:<40}{e.self_cpu_time_total / 1e3 / steps:>14.2f}"
+              f"{e.self_cpu_time_total / total:>8.1%}{e.count / steps:>12.0f}")
+    mm = sum(e.self_cpu_time_total for e in ops if e.key in MATMUL_OPS)
+    print(f"profile: matrix products {mm / total:.1%} of the op time, everything else {1 - mm / total:.1%}")
+    return {"profile_top": [(e.key, e.self_cpu_time_total / 1e3 / steps) for e in ops[:rows]],
+            "profile_matmul_share": mm / total}
+
+
+def bench(cfg, device, steps, peak_size=2048, profile_rows=0):
     from torch.utils.flop_counter import FlopCounterMode
     B = cfg.batch_size
     print(f"bench: {model_name(cfg)}, B={B} T={cfg.T} N={cfg.N} J={cfg.J} I={cfg.I}, device {device}, "
@@ -135,6 +161,8 @@ def bench(cfg, device, steps, peak_size=2048):
     if mem is not None:  # beside the paper's yardstick (sec:supp_computation)
         out["peak_gpu_gb"] = mem
         print(f"bench: peak GPU memory of the timed steps {mem:.2f} GB (torch.cuda.max_memory_allocated)")
+    if profile_rows:
+        out.update(profile_steps(one_step, 3, profile_rows))
     return out
 
 
@@ -219,6 +247,8 @@ def build_parser():
     p.add_argument("--bench-steps", type=number(POSITIVE), default=10, help="timed steps of --bench (default: 10)")
     p.add_argument("--peak-size", type=number(POSITIVE), default=2048,
                    help="n of the n^3 matmul that measures --bench's peak (default: 2048)")
+    p.add_argument("--profile", type=number(POSITIVE), default=0, metavar="ROWS",
+                   help="with --bench: profile 3 steps (torch.profiler) and print the ROWS ops with the most self time")
     return p
 
 
@@ -497,6 +527,8 @@ def main(argv=None):
     args = parser.parse_args(argv)
     if args.resume and args.overwrite:
         parser.error("--resume continues the run in --out and --overwrite replaces it; give one of them")
+    if args.profile and not args.bench:
+        parser.error("--profile profiles --bench's steps; give --bench too")
     if args.bench and int(os.environ.get("WORLD_SIZE", "1")) > 1:
         parser.error("--bench times one process; run it without torchrun")
     if args.threads:
@@ -516,7 +548,7 @@ def run_training(parser, args):
     if args.dry_run:
         return cfg
     if args.bench:
-        return bench(cfg, device, args.bench_steps, args.peak_size)
+        return bench(cfg, device, args.bench_steps, args.peak_size, args.profile)
     rank, world, device = init_distributed(device, cfg.batch_size)
     s = types.SimpleNamespace(args=args, cfg=cfg, run=run, device=device, rank=rank, world=world,
                               **{f"{n}_path": os.path.join(args.out, f"{n}.{e}")
