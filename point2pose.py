@@ -504,7 +504,7 @@ class PointEncoder(nn.Module):
         self.local1 = mlp(3, 32, 64, last_act=True)                       # mini-PointNet, per point
         self.local2 = mlp(128, 64, last_act=True)                         # [point; patch max]; forward splits its weight
         self.local3 = nn.Linear(64, cfg.k1)                               # after the max: per patch
-        self.sa1 = mlp(6, 32, 64, last_act=True)                          # PointNet++ SA: [xyz - centre; xyz]
+        self.sa1 = mlp(6, 32, 64)                                         # PointNet++ SA: [xyz - centre; xyz]
         self.sa2 = mlp(64 + 3, 128, cfg.k2)                               # global SA over the SA1 centres
         k3 = (0 if cfg.no_local else cfg.k1) + (0 if cfg.no_global else cfg.k2)
         self.proj = nn.Linear(k3, cfg.d_model)
@@ -542,11 +542,13 @@ class PointEncoder(nn.Module):
             # built: the same numbers in less time
             W, c = self.local2[0].weight, h.shape[-1]
             h = F.linear(h, W[:, :c]) + F.linear(maxpool(h, 2), W[:, c:], self.local2[0].bias)[:, :, None]
-            feats.append(self.local3(maxpool(F.relu(h), 2)))              # F_local (B, G, k1)
+            # ReLU is monotone, so ReLU after the max gives the same numbers (and gradients) on M times
+            # fewer values; so does SA1's last ReLU below
+            feats.append(self.local3(F.relu(maxpool(h, 2))))              # F_local (B, G, k1)
         if not cfg.no_global:
             ball = gather_points(points, groups["ball"])                  # (B, G, nsample, 3)
             h = torch.cat([(ball - centres[:, :, None]) / cfg.sa_radius, ball], -1)   # (B, G, nsample, 6)
-            h = torch.cat([maxpool(self.sa1(h), 2), centres], -1)             # (B, G, 67)
+            h = torch.cat([F.relu(maxpool(self.sa1(h), 2)), centres], -1)     # (B, G, 67)
             f_global = maxpool(self.sa2(h), 1)                                # F_global (B, k2)
             feats.append(f_global[:, None].expand(-1, centres.shape[1], -1))  # Duplicate(F_global, G)
         return self.proj(torch.cat(feats, -1)) + self.pos_s(centres)      # F_p (B, G, k3) -> (B, G, d)
@@ -1331,7 +1333,7 @@ class Movin(nn.Module):
         self.cfg = cfg
         d, dz, J = cfg.d_model, cfg.z_dim, cfg.J
         # feature encoder
-        self.sa1 = mlp(6, 64, 128, last_act=True)                         # per point of a ball: [xyz - centre; xyz]
+        self.sa1 = mlp(6, 64, 128)                                        # per point of a ball: [xyz - centre; xyz]
         self.sa2 = mlp(128 + 3, 256, d)                                   # global SA over the G centres
         self.pose_enc = mlp(J * 9, 256, d)                                # X_(t-1) (J, 9) -> one token
         self.pos_t = nn.Parameter(torch.zeros(cfg.T + 1, d))              # positions: T clouds, then the pose
@@ -1357,7 +1359,7 @@ class Movin(nn.Module):
         centres = gather_points(flat, _fps(flat, min(cfg.G, N)))                        # (BT, G, 3)
         ball = gather_points(flat, ball_query(centres, flat, cfg.sa_radius, cfg.sa_nsample))  # (BT, G, ns, 3)
         h = torch.cat([(ball - centres[:, :, None]) / cfg.sa_radius, ball], -1)          # (BT, G, ns, 6)
-        h = torch.cat([maxpool(self.sa1(h), 2), centres], -1)                           # (BT, G, 131)
+        h = torch.cat([F.relu(maxpool(self.sa1(h), 2)), centres], -1)  # (BT, G, 131); ReLU after the max, as Point2Pose
         f_p = maxpool(self.sa2(h), 1).view(B, T, -1)                                    # (B, T, d)
         f_x = self.pose_enc(history[:, -1].flatten(1))[:, None]                         # (B, 1, d)
         pos = torch.cat([self.pos_t[cfg.T - T:cfg.T], self.pos_t[cfg.T:]])              # (T + 1, d)
