@@ -264,9 +264,10 @@ def _argmax_rows(x):
 def square_distance(a, b):
     """Exact pairwise squared distances, summed coordinate by coordinate: no (B, G, N, C) difference tensor, and
     a third of the memory traffic. a (B, G, C), b (B, N, C) -> (B, G, N)."""
-    d = (a[..., 0, None] - b[:, None, :, 0]).square()
-    for c in range(1, a.shape[-1]):
-        d += (a[..., c, None] - b[:, None, :, c]).square()
+    a, b = a.transpose(1, 2).contiguous(), b.transpose(1, 2).contiguous()   # (B, C, G), (B, C, N): unit strides
+    d = (a[:, 0, :, None] - b[:, 0, None, :]).square_()
+    for c in range(1, a.shape[1]):
+        d += (a[:, c, :, None] - b[:, c, None, :]).square_()
     return d
 
 
