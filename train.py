@@ -104,25 +104,27 @@ MATMUL_OPS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::ma
               "aten::convolution")  # the ops the matmul peak speaks for
 
 
-def profile_steps(one_step, steps, rows):
-    """--profile: torch.profiler over `steps` training steps; prints the `rows` ops with the most self time and
-    the share of it spent in matrix products, the only ops the matmul peak can be reached by."""
+def profile_steps(one_step, steps, rows, device):
+    """--profile: torch.profiler over `steps` training steps; prints the `rows` ops with the most self time (on
+    the GPU for CUDA, where the CPU side only launches kernels) and the share of it spent in matrix products,
+    the only ops the matmul peak can be reached by."""
     from torch.profiler import ProfilerActivity, profile
-    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if torch.cuda.is_available() else [])
-    with profile(activities=activities) as prof:
+    cuda = torch.device(device).type == "cuda"
+    with profile(activities=[ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])) as prof:
         for _ in range(steps):
             one_step()
-    ops = [e for e in prof.key_averages() if e.self_cpu_time_total > 0]
-    total = sum(e.self_cpu_time_total for e in ops)
-    ops.sort(key=lambda e: -e.self_cpu_time_total)
+    self_us = (lambda e: e.self_device_time_total) if cuda else (lambda e: e.self_cpu_time_total)
+    ops = [e for e in prof.key_averages() if self_us(e) > 0]
+    total = sum(map(self_us, ops))
+    ops.sort(key=lambda e: -self_us(e))
     print(f"profile: {steps} steps, {total / 1e3 / steps:.1f} ms of op self time per step; the {rows} largest:")
     print(f"  {'op':<40}{'self ms/step':>14}{'share':>8}{'calls/step':>12}")
     for e in ops[:rows]:
-        print(f"  {e.key[:39]:<40}{e.self_cpu_time_total / 1e3 / steps:>14.2f}"
-              f"{e.self_cpu_time_total / total:>8.1%}{e.count / steps:>12.0f}")
-    mm = sum(e.self_cpu_time_total for e in ops if e.key in MATMUL_OPS)
+        print(f"  {e.key[:39]:<40}{self_us(e) / 1e3 / steps:>14.2f}"
+              f"{self_us(e) / total:>8.1%}{e.count / steps:>12.0f}")
+    mm = sum(self_us(e) for e in ops if e.key in MATMUL_OPS)
     print(f"profile: matrix products {mm / total:.1%} of the op time, everything else {1 - mm / total:.1%}")
-    return {"profile_top": [(e.key, e.self_cpu_time_total / 1e3 / steps) for e in ops[:rows]],
+    return {"profile_top": [(e.key, self_us(e) / 1e3 / steps) for e in ops[:rows]],
             "profile_matmul_share": mm / total}
 
 
@@ -162,7 +164,7 @@ def bench(cfg, device, steps, peak_size=2048, profile_rows=0):
         out["peak_gpu_gb"] = mem
         print(f"bench: peak GPU memory of the timed steps {mem:.2f} GB (torch.cuda.max_memory_allocated)")
     if profile_rows:
-        out.update(profile_steps(one_step, 3, profile_rows))
+        out.update(profile_steps(one_step, 3, profile_rows, device))
     return out
 
 
