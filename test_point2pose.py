@@ -663,16 +663,17 @@ def test_a_windows_noise_does_not_depend_on_the_batch_size():
     a, b = (model._window_noise(B, 3, torch.Generator().manual_seed(0), "cpu") for B in (8, 5))
     assert a.shape == (3, 8, 24, 9) and torch.equal(a[:, :5], b)
 
-def overfit(generative, ds, steps=800):
-    """One fixed batch of 8 windows of the tiny toy set, the cpu preset's model without the augmentations of the
-    history and of its heading frame (regularisers that would set the loss floor), AdamW at 1e-3 (a short run)."""
+def overfit(generative, ds, steps=600):
+    """One fixed batch of 8 windows of the tiny toy set, the cpu preset's model at the SMALL widths without the
+    augmentations of the history and of its heading frame (regularisers that would set the loss floor), AdamW at
+    2e-3 (a short run)."""
     torch.manual_seed(0)
-    model = Point2Pose(Point2PoseConfig(**{**point2pose.PRESETS["cpu"], "generative": generative, "history_noise_p": 0.0,
+    model = Point2Pose(Point2PoseConfig(**{**point2pose.PRESETS["cpu"], **SMALL, "generative": generative, "history_noise_p": 0.0,
                                            "history_jitter": 0.0, "history_turn_p": 0.0, "heading_jitter": 0.0}))
     items = [ds[int(k)] for k in np.linspace(0, len(ds) - 1, 8).round()]
     P, H, X = (torch.stack([it[key] for it in items]) for key in ("points", "history", "target"))
     g = torch.Generator().manual_seed(3)
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=0.0)
+    opt = torch.optim.AdamW(model.parameters(), lr=2e-3, weight_decay=0.0)
     losses = []
     for _ in range(steps):
         loss = model.loss(P, H, X, generator=g)
@@ -1522,6 +1523,20 @@ def run_cli(script, *args):
     return r.returncode, r.stderr
 
 
+def run_main(module, capsys, *args):
+    """A CLI's main(argv) in this process, for the refusals that must come before anything loads: (exit code,
+    stderr), as the interpreter would give them for that SystemExit."""
+    capsys.readouterr()
+    try:
+        module.main([*map(str, args)])
+        code = 0
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else int(e.code is not None)
+        if isinstance(e.code, str):
+            print(e.code, file=sys.stderr)
+    return code, capsys.readouterr().err
+
+
 def one_line(err, message):
     lines = [ln for ln in err.replace("\r", "\n").splitlines() if ln.strip()]
     assert "Traceback" not in err and lines and lines[-1].startswith("error:") and message in lines[-1], err
@@ -1594,8 +1609,8 @@ def test_float64_and_float16_inputs_are_cast_to_the_models_dtype():
     (["--N", "16"], "G=32 patch centres of M=16 points need N >= 32"),
     (["--resume", "--overwrite"], "give one of them"),
 ])
-def test_train_refuses_bad_flags_before_anything_loads_or_is_written(tmp_path, flags, message):
-    code, err = run_cli("train.py", "--out", tmp_path / "out", "--data-root", tmp_path / "cache", *flags)
+def test_train_refuses_bad_flags_before_anything_loads_or_is_written(tmp_path, capsys, flags, message):
+    code, err = run_main(train, capsys, "--out", tmp_path / "out", "--data-root", tmp_path / "cache", *flags)
     assert code == 2 and not (tmp_path / "out").exists() and not (tmp_path / "cache").exists()
     one_line(err, message)
 
@@ -1615,9 +1630,9 @@ def test_train_refuses_bad_flags_before_anything_loads_or_is_written(tmp_path, f
     (["--table", "t", "--train-flags=--out x"], "--train-flags: --out is set by the table"),
     (["--plot-drift", "/sys/d.png"], "cannot write in /sys"),
 ])
-def test_sample_refuses_bad_flags_before_evaluating(trained, data_root, tmp_path, flags, message):
+def test_sample_refuses_bad_flags_before_evaluating(trained, data_root, tmp_path, capsys, flags, message):
     flags = [f.replace("{tmp}", str(tmp_path)) for f in flags]
-    code, err = run_cli("sample.py", "--ckpt", trained / "best.pt", "--data-root", data_root, *flags)
+    code, err = run_main(sample, capsys, "--ckpt", trained / "best.pt", "--data-root", data_root, *flags)
     assert code == 2 and not list(tmp_path.iterdir()) and not [n for n in os.listdir(data_root) if "N100000" in n]
     one_line(err, message)
 
