@@ -113,8 +113,11 @@ def profile_steps(one_step, steps, rows, device):
     with profile(activities=[ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])) as prof:
         for _ in range(steps):
             one_step()
-    self_us = (lambda e: e.self_device_time_total) if cuda else (lambda e: e.self_cpu_time_total)
-    ops = [e for e in prof.key_averages() if self_us(e) > 0]
+    ops = list(prof.key_averages())
+    # torch < 2.4 names the GPU self time self_cuda_time_total; later versions deprecate it for self_device_*
+    gpu = "self_device_time_total" if ops and hasattr(ops[0], "self_device_time_total") else "self_cuda_time_total"
+    self_us = (lambda e: getattr(e, gpu)) if cuda else (lambda e: e.self_cpu_time_total)
+    ops = [e for e in ops if self_us(e) > 0]
     total = sum(map(self_us, ops))
     ops.sort(key=lambda e: -self_us(e))
     print(f"profile: {steps} steps, {total / 1e3 / steps:.1f} ms of op self time per step; the {rows} largest:")
