@@ -473,7 +473,8 @@ TABLES = {
     "supp_ablation": (("ar",), [("{name} (T={T} -> T={T1})", []),
                                 ("{name} (only T=1 for PC encoder, T={T} -> T={T1})", ["--pc-last-frame-only"])]),
     "t": (("ar",), [("T={T} -> T={T1}", ["--T", "2"]), ("T={T} -> T={T1}", ["--T", "3"]),
-                    ("T={T} -> T={T1} (Ours)", []), ("T={T} -> T={T1}", ["--T", "8"])]),
+                    ("T={T} -> T={T1} (Ours)", []), ("T={T} -> T={T1}", ["--T", "8"]),
+                    ("T={T} -> T={T1}", ["--T", "16"])]),
     "sparse": (("ar",), [("T={T} -> T={T1}, N={N} (Ours)", []), ("T={T} -> T={T1}, N={N}", ["--N", "128"]),
                          ("T={T} -> T={T1}, N={N}", ["--N", "64"])]),
     "additions": (("gt", "ar"), [("the paper's model, 9 epochs", _PAPER9)] + [

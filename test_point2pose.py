@@ -1914,7 +1914,7 @@ def test_rows_that_resolve_to_the_same_config_share_one_run_directory():
     assert len({json.dumps(cs[0], sort_keys=True) for cs in by_dir.values()}) == len(by_dir)  # one directory per config
     ours = [p["row"]["label"] for p in plan if p["dir"] == os.path.join("R", "ours_s3")]
     assert len(ours) == 5 and "= the cpu preset (Ours)" in ours[-1]       # the paper + every addition is Ours
-    assert slug("--T", "4") == "ours" and len(by_dir) == 21
+    assert slug("--T", "4") == "ours" and len(by_dir) == 22
 
 
 TABLE_FLAGS = " ".join(TINY + ["--epochs", "2", "--data-size", "tiny"])  # the `trained` fixture's run
