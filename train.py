@@ -29,6 +29,7 @@ import dataclasses
 import datetime
 import json
 import math
+import operator
 import os
 import signal
 import time
@@ -116,7 +117,7 @@ def profile_steps(one_step, steps, rows, device):
     ops = list(prof.key_averages())
     # torch < 2.4 names the GPU self time self_cuda_time_total; later versions deprecate it for self_device_*
     gpu = "self_device_time_total" if ops and hasattr(ops[0], "self_device_time_total") else "self_cuda_time_total"
-    self_us = (lambda e: getattr(e, gpu)) if cuda else (lambda e: e.self_cpu_time_total)
+    self_us = operator.attrgetter(gpu if cuda else "self_cpu_time_total")
     ops = [e for e in ops if self_us(e) > 0]
     total = sum(map(self_us, ops))
     ops.sort(key=lambda e: -self_us(e))
