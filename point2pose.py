@@ -68,6 +68,7 @@ class Point2PoseConfig:
     history_noise_p: float = _f(0.0, "not in the paper: training histories replaced by N(0, I) (--init noise)")
     history_jitter: float = _f(0.0, "not in the paper: max std of a per-window offset on training histories")
     history_turn_p: float = _f(0.0, "not in the paper: training histories (not cloud or target) turned about z")
+    history_self_p: float = _f(0.0, "not in the paper: training histories offset by the model's own error")
     train_i_closed: bool = _f(True, "training i uniform on [0, I] as written; False: the levels sampling visits")
     heading_frame: bool = _f(False, "not in the paper: clouds and poses turned into the last pose's heading")
     heading_jitter: float = _f(0.0, "not in the paper: training std (rad) of a random turn of that frame")
@@ -143,7 +144,7 @@ FIELD_RANGES = {
     "sa_radius": Range(0, open_lo=True), "sa_nsample": POSITIVE, "d_model": POSITIVE, "n_head": POSITIVE,
     "k_p": POSITIVE, "gcn_width": POSITIVE, "gcn_blocks": POSITIVE, "k_x": POSITIVE, "d_denoiser": POSITIVE,
     "denoiser_blocks": POSITIVE, "I": POSITIVE, "eta": PROBABILITY, "sigma": NONNEGATIVE,
-    "history_noise_p": PROBABILITY, "history_jitter": NONNEGATIVE, "history_turn_p": PROBABILITY,
+    "history_noise_p": PROBABILITY, "history_jitter": NONNEGATIVE, "history_turn_p": PROBABILITY, "history_self_p": PROBABILITY,
     "heading_jitter": NONNEGATIVE, "lr": Range(0, open_lo=True), "weight_decay": NONNEGATIVE,
     "batch_size": POSITIVE, "epochs": POSITIVE, "z_dim": POSITIVE, "beta": NONNEGATIVE, "experts": POSITIVE,
 }
@@ -1077,6 +1078,32 @@ class Point2Pose(nn.Module):
         replace = torch.rand(B, 1, 1, 1, generator=generator, device=dev) < cfg.history_noise_p
         return torch.where(replace, noise, history)
 
+    @torch.no_grad()
+    def own_error_history(self, points, history, target, groups, rows, generator=None):
+        """With probability history_self_p per window (not in the paper), the history (B, T-1, J, 9) is offset,
+        every frame alike, by u times the model's own error on the window, u ~ U(0, 2): X_hist + u (X_pred -
+        X_gt), X_pred from a 4-level sample of the weights as they are. In a rollout the history carries the
+        model's own earlier errors, which persist from frame to frame; jitter and noise are not shaped like them.
+        Costs a forward pass of the encoders on the chosen windows. The draws are the whole batch's; the
+        errors are computed for the rows of this call (points, groups: those rows; history, target: all)."""
+        p = self.cfg.history_self_p
+        if p == 0 or self.cfg.no_pose_point or self.cfg.regression:
+            return history
+        B, dev = history.shape[0], history.device
+        u = 2 * torch.rand(B, generator=generator, device=dev) * (torch.rand(B, generator=generator, device=dev) < p)
+        mine = torch.zeros(B, dtype=torch.bool, device=dev)
+        mine[rows] = True
+        sel = (u > 0) & mine
+        if not sel.any():
+            return history
+        r = sel[rows]                                                       # the chosen rows among points'
+        f_px = self.encode(points[rows][r], history[sel], {k: v[r] for k, v in groups.items()})
+        plan = self.sampler_plan(self.cfg.generative, min(4, self.cfg.I))
+        x_pred = self._sample(f_px, self.anchor(history[sel]), generator, plan)   # (b, J, 9)
+        history = history.clone()
+        history[sel] += u[sel].view(-1, 1, 1, 1) * (x_pred - target[sel])[:, None]
+        return history
+
     def to_heading_frame(self, points, history, generator=None, train=False):
         """heading_frame (not in the paper): turn the clouds (B, T, N, 3) and the history (B, T-1, J, 9) about z
         by R_z(-psi), psi the heading of the last history pose's root (`heading_rotation`), so that the model
@@ -1136,6 +1163,7 @@ class Point2Pose(nn.Module):
         groups = self.group_frames(points[rows])                          # distances only: before the turn
         points, history, Rz = self.to_heading_frame(points, history, generator, train=True)
         target = target if Rz is None else rotate_pose(target, Rz)
+        history = self.own_error_history(points, history, target, groups, rows, generator)
         f_px, anchor = self.encode(points[rows], history[rows], groups), self.anchor(history[rows])
         B = target.shape[0]
         if cfg.regression:

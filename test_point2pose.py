@@ -473,6 +473,29 @@ def test_history_turn_turns_a_fraction_p_of_histories_about_z_as_a_whole():
     assert torch.allclose(out, rotate_pose(H, rot_z(turn[:, 0])), atol=1e-4)        # the whole pose turns, joints included
 
 
+def test_own_error_history_offsets_every_history_frame_by_the_models_error_on_the_window():
+    """history_self_p: a chosen window's history moves, all its frames alike, by u (X_pred - X_gt), u in [0, 2];
+    a model whose sample is the target leaves it as it was; rows limits the change to this call's rows."""
+    model = Point2Pose(Point2PoseConfig(history_self_p=1.0, **SMALL))
+    P, H, X = batch(6, 4, 64)
+    groups, g = model.group_frames(P), torch.Generator().manual_seed(0)
+    d = model.own_error_history(P, H, X, groups, slice(None), g) - H        # (B, T-1, J, 9)
+    assert torch.allclose(d[:, 0], d[:, 2], atol=1e-6) and d.abs().amax((1, 2, 3)).min() > 0
+    x_pred = X + torch.linspace(-1, 1, 9)                               # a model off by a known error
+    model._sample = lambda f_px, anchor, generator, plan: x_pred[:len(f_px)]
+    d = model.own_error_history(P, H, X, groups, slice(None), g) - H
+    u = d[:, 0, 0, -1]                                                  # the last channel is off by +1
+    assert torch.allclose(d, u.view(-1, 1, 1, 1) * torch.linspace(-1, 1, 9), atol=1e-6) and 0 < u.min() and u.max() <= 2
+    model._sample = lambda f_px, anchor, generator, plan: X[:len(f_px)]
+    assert torch.equal(model.own_error_history(P, H, X, groups, slice(None), g), H)   # no error, no offset
+    del model._sample
+    sub = {k: v[:2] for k, v in groups.items()}
+    d = model.own_error_history(P[:2], H, X, sub, slice(0, 2), g) - H
+    assert d[2:].abs().max() == 0 and d[:2].abs().amax((1, 2, 3)).min() > 0
+    model.cfg.history_self_p = 0.0
+    assert model.own_error_history(P, H, X, groups, slice(None), g) is H
+
+
 def test_heading_frame_turns_the_root_to_heading_zero_and_back():
     from point2pose import heading_rotation, rotate_pose
     g = torch.Generator().manual_seed(0)
