@@ -359,21 +359,10 @@ def running_circle(m):
     m.A[:, 0, 1] += -0.3                                            # lean into the turn
 
 
-def _path(m, rng, v, turn, slow):
-    """Travel along a smooth random path at v m/s, facing along it, turning at up to turn / 2 rad/s; the body
-    leans into the turns (as running_circle does, in proportion to v times the turn rate)."""
-    head = np.cumsum(rng.uniform(-turn, turn) * (slow[:, 1] - 0.5)) / FPS_HZ + 0.6 * (slow[:, 2] - 0.5)
-    m.yaw += head
-    step = v / FPS_HZ * np.stack([np.sin(head), -np.cos(head)], -1)   # facing -y turned by the heading
-    m.xy += np.cumsum(step, 0) - step.sum(0) / 2
-    m.A[:, 0, 1] -= np.clip(0.15 * v * np.gradient(head) * FPS_HZ, -0.35, 0.35)
-
-
 def free_motion(m):
     """Smooth random motion inside the comfortable joint ranges (_FREE): every joint axis follows its own
     band-limited signal (0.2-2 Hz) mixed with one shared by its limb group (coordination); some takes add a
-    crouch, sit or kneel (pelvis down to about 0.4 m), a bend (forward, back or to the side, the arm on the
-    stretched side following it in some takes), or a walk or a jog along a random path."""
+    crouch, sit or kneel (pelvis down to about 0.4 m), a forward bend, or a walk along a random path."""
     rng, t = m.rng, m.t
     groups = np.zeros((J, 3), int)                                  # 0 torso/head, 1 left arm, 2 right arm, 3 legs
     groups[[13, 16, 18, 20, 22]], groups[[14, 17, 19, 21, 23]], groups[_LEGS] = 1, 2, 3
@@ -382,7 +371,7 @@ def free_motion(m):
     m.A += _free_angles(u)
     slow = 0.5 + 0.5 * smooth_noise(rng, t, 3, 0.1, 0.4)             # (F, 3) within [0, 1]
     level = rng.uniform(0.5, 1.0) * (0.9 + 0.2 * (slow[:, 0] - 0.5))    # a depth that drifts, within [0, 1]
-    kind = rng.choice(["stand", "crouch", "kneel", "bend", "walk", "jog"], p=[0.2, 0.15, 0.15, 0.2, 0.15, 0.15])
+    kind = rng.choice(["stand", "crouch", "kneel", "bend", "walk"], p=[0.25, 0.2, 0.15, 0.15, 0.25])
     if kind == "crouch":                                            # squat or sit on the heels: pelvis at 0.4 m
         m.A[:, _LEGS] *= (1 - level)[:, None, None]
         m.both("hip", rx=-1.8 * level), m.both("knee", rx=2.4 * level), m.both("ankle", rx=-0.6 * level)
@@ -392,26 +381,17 @@ def free_motion(m):
         m.A[:, _LEGS] *= (1 - level)[:, None, None]
         m.side(s, "knee", rx=1.6 * level), m.side(s, "ankle", rx=0.4 * level)
         m.side(1 - s, "hip", rx=-1.3 * level), m.side(1 - s, "knee", rx=1.4 * level)
-    elif kind == "bend":                                            # forward or back, and side to side
-        fwd = rng.uniform(-0.4, 1.0) * level
-        lat = rng.uniform(0, 1) * smooth_noise(rng, t, 1, 0.2, 0.6)[:, 0]  # (F,) within [-1, 1], + bends right
-        m.spine(rx=1.1 * fwd, ry=0.7 * lat), m.both("hip", rx=-0.5 * np.clip(fwd, 0, None), ry=-0.15 * np.abs(lat))
-        m.xy[:, 0] += 0.2 * lat                                     # the hips sway sideways with it
-        if rng.random() < 0.5:                                      # the arm on the stretched side reaches over
-            for s, w in ((Take.R, np.clip(lat, 0, 1)), (Take.L, np.clip(-lat, 0, 1))):
-                j = JOINT_NAMES.index(("left_", "right_")[s] + "shoulder")
-                over = -1.2 if s == Take.L else 1.2                 # the mirrored ry of an arm overhead
-                m.A[:, j, 1] += w * (over - m.A[:, j, 1])
+    elif kind == "bend":
+        m.spine(rx=1.1 * level), m.both("hip", rx=-0.5 * level)
     elif kind == "walk":                                            # along a smooth random path, facing forward
         m.A[:, _LEGS] *= 0.3
         m.walk(rng.uniform(0.7, 1.1) * W0, rng.uniform(0.5, 1.0))
-        _path(m, rng, rng.uniform(0.3, 1.0), 1.2, slow)
-    elif kind == "jog":                                             # running legs, feet kept on the floor
-        m.A[:, _LEGS] *= 0.3
-        m.gait(rng.uniform(1.1, 1.5) * W0, rng.uniform(0.6, 1.1), lean=rng.uniform(0.05, 0.2), arms=rng.random() < 0.7)
-        m.lift[:] = 0
-        _path(m, rng, rng.uniform(1.2, 2.5), 3.0, slow)
-    if kind not in ("walk", "jog"):
+        v = rng.uniform(0.3, 1.0)                                   # m/s along the heading
+        head = np.cumsum(rng.uniform(-1.2, 1.2) * (slow[:, 1] - 0.5)) / FPS_HZ + 0.6 * (slow[:, 2] - 0.5)
+        m.yaw += head
+        step = v / FPS_HZ * np.stack([np.sin(head), -np.cos(head)], -1)   # facing -y turned by the heading
+        m.xy += np.cumsum(step, 0) - step.sum(0) / 2
+    if kind != "walk":
         m.yaw += rng.uniform(0, 1.5) * smooth_noise(rng, t, 1, 0.1, 0.5)[:, 0]    # turns on the spot
 
 
@@ -899,7 +879,7 @@ def gpc_check(n_frames=120, noise=0.01, stray=0.01, edge=0.5, seed=0):
 # -----------------------------------------------------------------------------
 # ToyMVPose3D: build, cache, load
 
-VERSION = 6
+VERSION = 5
 SPLITS = ("train", "val", "test", "novel_sensor")
 # train: many short takes, each its own subject, family (SEEN_FAMILIES, free motion a third of them) and random
 # sensor; val: the seen families, sensor 0; test: every family, sensor 0 (the paper's single view, long enough
