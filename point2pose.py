@@ -1653,9 +1653,10 @@ def config_to_dict(cfg):
 
 def config_from_dict(d):
     """Rebuild a Point2PoseConfig from a checkpoint's dict; ValueError names the first bad field. A checkpoint
-    written before MOVIN existed is a Point2Pose one: `model` and MOVIN's own fields are the only ones that may
-    be absent (they change nothing in a Point2Pose model)."""
+    written before MOVIN existed is a Point2Pose one: `model` and MOVIN's own fields may be absent (they change
+    nothing in a Point2Pose model), and so may history_self_p, whose default (off) is how such a file trained."""
     fields = {f.name: f for f in dataclasses.fields(Point2PoseConfig)}
+    d = {"history_self_p": 0.0, **d}
     if d.get("model", "point2pose") == "point2pose":
         d = {"model": "point2pose", **{k: _field_default(fields[k]) for k in ("z_dim", "beta", "experts")}, **d}
     for k in d:

@@ -1873,6 +1873,8 @@ def test_a_checkpoint_without_the_model_field_loads_as_point2pose():
     d = point2pose.config_to_dict(Point2PoseConfig(**SMALL))
     old = {k: v for k, v in d.items() if k not in ("model", "z_dim", "beta", "experts")}   # before MOVIN existed
     assert point2pose.config_from_dict(old) == Point2PoseConfig(**SMALL)
+    older = {k: v for k, v in old.items() if k != "history_self_p"}               # before history_self_p
+    assert point2pose.config_from_dict(older) == Point2PoseConfig(**SMALL)
     with pytest.raises(ValueError, match="'z_dim' is missing"):                # a MOVIN checkpoint needs its own
         point2pose.config_from_dict({k: v for k, v in {**d, "model": "movin"}.items() if k != "z_dim"})
     with pytest.raises(ValueError, match="'sigma' is missing"):
