@@ -144,9 +144,10 @@ FIELD_RANGES = {
     "sa_radius": Range(0, open_lo=True), "sa_nsample": POSITIVE, "d_model": POSITIVE, "n_head": POSITIVE,
     "k_p": POSITIVE, "gcn_width": POSITIVE, "gcn_blocks": POSITIVE, "k_x": POSITIVE, "d_denoiser": POSITIVE,
     "denoiser_blocks": POSITIVE, "I": POSITIVE, "eta": PROBABILITY, "sigma": NONNEGATIVE,
-    "history_noise_p": PROBABILITY, "history_jitter": NONNEGATIVE, "history_turn_p": PROBABILITY, "history_self_p": PROBABILITY,
-    "heading_jitter": NONNEGATIVE, "lr": Range(0, open_lo=True), "weight_decay": NONNEGATIVE,
-    "batch_size": POSITIVE, "epochs": POSITIVE, "z_dim": POSITIVE, "beta": NONNEGATIVE, "experts": POSITIVE,
+    "history_noise_p": PROBABILITY, "history_jitter": NONNEGATIVE, "history_turn_p": PROBABILITY,
+    "history_self_p": PROBABILITY, "heading_jitter": NONNEGATIVE, "lr": Range(0, open_lo=True),
+    "weight_decay": NONNEGATIVE, "batch_size": POSITIVE, "epochs": POSITIVE, "z_dim": POSITIVE, "beta": NONNEGATIVE,
+    "experts": POSITIVE,
 }
 FIELD_CHOICES = {"generative": ("dm", "cfm"), "schedule": ("cosine", "linear"), "cfm_sampler": ("literal", "literal_batch_ot", "euler"),
                  "history_residual": ("velocity", "last", "none"), "model": ("point2pose", "movin")}
@@ -1090,10 +1091,10 @@ class Point2Pose(nn.Module):
         if p == 0 or self.cfg.no_pose_point or self.cfg.regression:
             return history
         B, dev = history.shape[0], history.device
-        u = 2 * torch.rand(B, generator=generator, device=dev) * (torch.rand(B, generator=generator, device=dev) < p)
-        mine = torch.zeros(B, dtype=torch.bool, device=dev)
-        mine[rows] = True
-        sel = (u > 0) & mine
+        u = 2 * torch.rand(B, generator=generator, device=dev)
+        chosen = torch.rand(B, generator=generator, device=dev) < p
+        sel = torch.zeros(B, dtype=torch.bool, device=dev)
+        sel[rows] = chosen[rows]                                            # the chosen windows of this call
         if not sel.any():
             return history
         r = sel[rows]                                                       # the chosen rows among points'
