@@ -1114,6 +1114,10 @@ class WindowDataset(torch.utils.data.Dataset):
                     target=self._pose[g], sequence=s, action=self._seq_action[s], subject=self._seq_subject[s],
                     frame=f)
 
+    def earlier_windows(self, k):
+        """How many windows of window k's sequence come before it (Point2Pose.rollout_history)."""
+        return int(k - self._win_start[np.searchsorted(self._win_start, k, side="right") - 1])
+
     def sequence(self, k):
         """Sequence k whole (for autoregressive evaluation): points (F, N, 3), center (F, 3), pose (F, J, 9),
         root (F, 3) the world position of joint 0 (so predictions can be drawn back in the scene)."""

@@ -69,6 +69,8 @@ class Point2PoseConfig:
     history_jitter: float = _f(0.0, "not in the paper: max std of a per-window offset on training histories")
     history_turn_p: float = _f(0.0, "not in the paper: training histories (not cloud or target) turned about z")
     history_self_p: float = _f(0.0, "not in the paper: training histories offset by the model's own error")
+    history_rollout_k: int = _f(0, "not in the paper: with k > 0, history_self_p's histories are instead the "
+                                   "model's own rollout over the k windows before")
     train_i_closed: bool = _f(True, "training i uniform on [0, I] as written; False: the levels sampling visits")
     heading_frame: bool = _f(False, "not in the paper: clouds and poses turned into the last pose's heading")
     heading_jitter: float = _f(0.0, "not in the paper: training std (rad) of a random turn of that frame")
@@ -106,6 +108,8 @@ class Point2PoseConfig:
             raise ValueError(f"parents must be -1 for joint 0 and parents[j] < j (a tree rooted at 0), got {list(self.parents)}")
         if self.G > self.N or self.M > self.N:
             raise ValueError(f"G={self.G} patch centres of M={self.M} points need N >= {max(self.G, self.M)} points, got N={self.N}")
+        if self.history_rollout_k and not self.history_self_p:
+            raise ValueError("history_rollout_k > 0 rolls out a fraction history_self_p of the windows: set history_self_p > 0")
         if self.no_global and self.no_local:
             raise ValueError("no_global and no_local together leave no point cloud feature")
         for name in ("d_model", "d_denoiser"):
@@ -145,7 +149,7 @@ FIELD_RANGES = {
     "k_p": POSITIVE, "gcn_width": POSITIVE, "gcn_blocks": POSITIVE, "k_x": POSITIVE, "d_denoiser": POSITIVE,
     "denoiser_blocks": POSITIVE, "I": POSITIVE, "eta": PROBABILITY, "sigma": NONNEGATIVE,
     "history_noise_p": PROBABILITY, "history_jitter": NONNEGATIVE, "history_turn_p": PROBABILITY,
-    "history_self_p": PROBABILITY, "heading_jitter": NONNEGATIVE, "lr": Range(0, open_lo=True),
+    "history_self_p": PROBABILITY, "history_rollout_k": NONNEGATIVE, "heading_jitter": NONNEGATIVE, "lr": Range(0, open_lo=True),
     "weight_decay": NONNEGATIVE, "batch_size": POSITIVE, "epochs": POSITIVE, "z_dim": POSITIVE, "beta": NONNEGATIVE,
     "experts": POSITIVE,
 }
@@ -1088,7 +1092,7 @@ class Point2Pose(nn.Module):
         Costs a forward pass of the encoders on the chosen windows. The draws are the whole batch's; the
         errors are computed for the rows of this call (points, groups: those rows; history, target: all)."""
         p = self.cfg.history_self_p
-        if p == 0 or self.cfg.no_pose_point or self.cfg.regression:
+        if p == 0 or self.cfg.history_rollout_k or self.cfg.no_pose_point or self.cfg.regression:
             return history
         B, dev = history.shape[0], history.device
         u = 2 * torch.rand(B, generator=generator, device=dev)
@@ -1103,6 +1107,37 @@ class Point2Pose(nn.Module):
         x_pred = self._sample(f_px, self.anchor(history[sel]), generator, plan)   # (b, J, 9)
         history = history.clone()
         history[sel] += u[sel].view(-1, 1, 1, 1) * (x_pred - target[sel])[:, None]
+        return history
+
+    @torch.no_grad()
+    def rollout_history(self, history, prev, rows, generator=None):
+        """With history_rollout_k = k > 0 (not in the paper), a fraction history_self_p of the training windows
+        get the history a rollout would give them: from the ground-truth history of the window k frames earlier,
+        the model (its weights as they are, 4-level samples, `sample`) predicts the next k frames in turn, each
+        prediction becoming the last history frame of the next window. The last min(k, T-1) history frames are
+        then the model's own, with the error that builds up over k steps, while the clouds stay true.
+        history (B, T-1, J, 9); prev from `train.get_batch`: points (B, k, T, N, 3) of the k windows before,
+        the history (B, T-1, J, 9) of the first of them, and valid (B,) (a window with k windows before it in
+        its sequence); None leaves the history as it is. Only this call's rows are rolled out; the sampling
+        noise comes from a generator seeded once from generator, so the batch's other draws do not depend on rows."""
+        cfg = self.cfg
+        if not cfg.history_rollout_k or prev is None or cfg.no_pose_point or cfg.regression:
+            return history
+        prev_points, prev_history, valid = prev
+        B, dev = history.shape[0], history.device
+        seed = int(torch.randint(2 ** 62, (1,), generator=generator, device=dev))
+        chosen = (torch.rand(B, generator=generator, device=dev) < cfg.history_self_p) & valid.bool()
+        sel = torch.zeros(B, dtype=torch.bool, device=dev)
+        sel[rows] = chosen[rows]
+        if not sel.any():
+            return history
+        g = torch.Generator(device=dev).manual_seed(seed)
+        h = prev_history[sel]                                               # (b, T-1, J, 9)
+        for j in range(prev_points.shape[1]):
+            x = self.sample(prev_points[sel, j], h, generator=g, steps=min(4, cfg.I))   # (b, J, 9)
+            h = torch.cat([h[:, 1:], x[:, None]], 1)
+        history = history.clone()
+        history[sel] = h
         return history
 
     def to_heading_frame(self, points, history, generator=None, train=False):
@@ -1145,7 +1180,7 @@ class Point2Pose(nn.Module):
         t = (i.float() / self.cfg.I).view(-1, 1, 1)
         return cfm_perturb(self._ot_noise(x_gt, generator), x_gt, t, self.cfg.sigma, eps)
 
-    def loss(self, points, history, target, generator=None, rows=None, check_finite=True):
+    def loss(self, points, history, target, generator=None, rows=None, check_finite=True, prev=None):
         """alg:algorithm_train: F_px, then i ~ Uniform, X_i = Perturb(X_gt, i), X_pred_i = denoise, eq:loss_fn.
 
         The paper draws i uniformly from [0, I]. By default we draw the levels the sampler visits: DM
@@ -1156,10 +1191,11 @@ class Point2Pose(nn.Module):
         draws and the OT plan of the perturbation are the whole batch's (they are cheap; the encoders and the
         denoisers, which are not, see only `rows`), so K data-parallel processes that each take 1/K of a batch
         give the one-process loss of that batch row for row (train.py under torchrun). check_finite: see
-        `check_inputs`."""
+        `check_inputs`. prev: the windows before, for `rollout_history`."""
         cfg = self.cfg
         points, history, target = self.check_inputs(points, history, target, check_finite)
         rows = slice(None) if rows is None else rows
+        history = self.rollout_history(history, prev, rows, generator)
         history = self.augment_history(history, generator)
         groups = self.group_frames(points[rows])                          # distances only: before the turn
         points, history, Rz = self.to_heading_frame(points, history, generator, train=True)
@@ -1174,9 +1210,9 @@ class Point2Pose(nn.Module):
         x_noisy = self.perturb(target, i, generator)                      # (B, J, 9): the OT plan is the batch's
         return pose_loss(self.denoise(x_noisy[rows], f_px, i[rows], anchor), target[rows])
 
-    def forward(self, points, history, target, generator=None, rows=None, check_finite=True):
+    def forward(self, points, history, target, generator=None, rows=None, check_finite=True, prev=None):
         """`loss`: DistributedDataParallel runs a module's forward, so under torchrun train.py calls the loss as this."""
-        return self.loss(points, history, target, generator, rows, check_finite)
+        return self.loss(points, history, target, generator, rows, check_finite, prev)
 
     @torch.no_grad()
     def sample(self, points, history, method=None, generator=None, steps=None):
@@ -1655,9 +1691,10 @@ def config_to_dict(cfg):
 def config_from_dict(d):
     """Rebuild a Point2PoseConfig from a checkpoint's dict; ValueError names the first bad field. A checkpoint
     written before MOVIN existed is a Point2Pose one: `model` and MOVIN's own fields may be absent (they change
-    nothing in a Point2Pose model), and so may history_self_p, whose default (off) is how such a file trained."""
+    nothing in a Point2Pose model), and so may history_self_p and history_rollout_k, whose defaults (off) are how
+    such a file trained."""
     fields = {f.name: f for f in dataclasses.fields(Point2PoseConfig)}
-    d = {"history_self_p": 0.0, **d}
+    d = {"history_self_p": 0.0, "history_rollout_k": 0, **d}
     if d.get("model", "point2pose") == "point2pose":
         d = {"model": "point2pose", **{k: _field_default(fields[k]) for k in ("z_dim", "beta", "experts")}, **d}
     for k in d:

@@ -496,6 +496,36 @@ def test_own_error_history_offsets_every_history_frame_by_the_models_error_on_th
     assert model.own_error_history(P, H, X, groups, slice(None), g) is H
 
 
+def test_rollout_history_makes_the_last_history_frames_the_models_own_k_step_predictions():
+    """history_rollout_k: from the history of the window k frames before, each of the k predictions becomes the
+    last history frame of the next window; a model that predicts the true next pose gives the true history
+    back; windows without k windows before them, and rows outside this call, keep their history."""
+    model = Point2Pose(Point2PoseConfig(history_self_p=1.0, history_rollout_k=2, **SMALL))
+    P, H, X = batch(4, 4, 64)
+    g = torch.Generator().manual_seed(0)
+    seq = torch.randn(4, 5, 24, 9, generator=g)                         # frames w-2 .. w+2 of each window's sequence
+    prev = (P[:, None].expand(-1, 2, -1, -1, -1), seq[:, :3], torch.tensor([True, True, True, False]))
+    model.sample = lambda points, history, generator=None, steps=None: history[:, -1] + 1   # off by +1 a step
+    out = model.rollout_history(H, prev, slice(None), g)
+    s2 = seq[:, 2]
+    assert torch.allclose(out[:3], torch.stack([s2, s2 + 1, s2 + 2], 1)[:3], atol=1e-6) and torch.equal(out[3], H[3])
+    flat = seq.flatten(0, 1)                                            # every frame differs from every other
+
+    def oracle(points, history, generator=None, steps=None):           # the pose after the history's last frame
+        return flat[[int((flat == h).flatten(1).all(1).nonzero()) + 1 for h in history[:, -1]]]
+    model.sample = oracle
+    assert torch.equal(model.rollout_history(H, prev, slice(None), g)[:3], seq[:3, 2:])
+    out = model.rollout_history(H, prev, slice(0, 2), g)
+    assert torch.equal(out[:2], seq[:2, 2:]) and torch.equal(out[2:], H[2:])
+    del model.sample                                                    # the model's own sampler
+    out = model.rollout_history(H, prev, slice(None), g)
+    assert torch.isfinite(out).all() and torch.equal(out[:3, 0], seq[:3, 2]) and not torch.equal(out[:3, 1:], seq[:3, 3:])
+    assert model.own_error_history(P, H, X, model.group_frames(P), slice(None), g) is H   # the rollout replaces it
+    assert model.rollout_history(H, None, slice(None), g) is H
+    with pytest.raises(ValueError, match="history_self_p > 0"):
+        Point2PoseConfig(history_rollout_k=2)
+
+
 def test_heading_frame_turns_the_root_to_heading_zero_and_back():
     from point2pose import heading_rotation, rotate_pose
     g = torch.Generator().manual_seed(0)
@@ -742,6 +772,19 @@ def tiny_root(tmp_path_factory):
 @pytest.fixture(scope="module")
 def tiny_train(tiny_root):
     return data.ToyMVPose3D("train", T=4, N=64, size="tiny", root=tiny_root, workers=1)
+
+
+def test_get_batch_gives_the_k_windows_before_each_window_for_the_rollout(tiny_train):
+    k, idx = 2, [0, 1, 2, 5]                                            # windows 0 and 1 start their sequence
+    b = train.get_batch(tiny_train, idx, "cpu", k)
+    points, history, valid = b["prev"]
+    assert points.shape == (4, k, 4, 64, 3) and history.shape == (4, 3, 24, 9)
+    assert valid.tolist() == [tiny_train.earlier_windows(i) >= k for i in idx] == [False, False, True, True]
+    for r in (2, 3):
+        i = idx[r]
+        assert all(torch.equal(points[r, j], tiny_train[i - k + j]["points"]) for j in range(k))
+        assert torch.equal(history[r], tiny_train[i - k]["history"])
+    assert "prev" not in train.get_batch(tiny_train, idx, "cpu")
 
 
 def _rendered_frames(actions=("boxing", "jump_rotate_180", "running_circle"), frame=8, scale=0.5):
@@ -1412,6 +1455,17 @@ def test_resume_gives_the_same_losses(tmp_path, data_root):
     assert len(losses(full)) == 8 and losses(split) == losses(full)  # exactly, step by step
     a, b = (torch.load(p / "last.pt", weights_only=True)["model"] for p in (full, split))
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_rollout_history_training_runs_and_resumes_to_the_same_losses(tmp_path, data_root):
+    flags = ("--epochs", "2", "--history-self-p", "1", "--history-rollout-k", "2")
+    full, split = tmp_path / "full", tmp_path / "split"
+    train.main(train_args(full, data_root, *flags))
+    train.main(train_args(split, data_root, *flags, "--stop-after", "2"))
+    train.main(["--resume", "--out", str(split), "--data-root", data_root, "--log-every", "1", "--eval-every", "2"])
+    loss = [l for _, l in losses(full)]
+    assert losses(split) == losses(full) and all(math.isfinite(l) for l in loss)
+    assert Point2Pose.from_checkpoint(str(full / "last.pt")).cfg.history_rollout_k == 2
 
 
 def torchrun(nproc, *args):

@@ -50,12 +50,23 @@ from point2pose import (FORMAT, POSITIVE, NONNEGATIVE, RUN_FILES, ArgumentParser
 # data: in memory, batched by indexing with a seeded permutation (no DataLoader workers)
 
 
-def get_batch(ds, idx, device):
+def get_batch(ds, idx, device, k=0):
     """Stack dataset items idx into (B, T, N, 3) points, (B, T-1, J, 9) history, (B, J, 9) target, on device
-    (to CUDA without waiting for the GPU: `to_device`)."""
-    items = [ds[int(i)] for i in idx]
-    return {k: to_device(torch.stack([torch.as_tensor(it[k]) for it in items]).float(), device)
-            for k in ("points", "history", "target")}
+    (to CUDA without waiting for the GPU: `to_device`). k > 0 (history_rollout_k) adds "prev", what
+    `Point2Pose.rollout_history` rolls out: the points (B, k, T, N, 3) of the k windows before each one, the
+    history of the first of them and whether the sequence has them (B,) (where not, the window's own, unused)."""
+    idx = [int(i) for i in idx]
+    items = [ds[i] for i in idx]
+    batch = {key: to_device(torch.stack([torch.as_tensor(it[key]) for it in items]).float(), device)
+             for key in ("points", "history", "target")}
+    if k:
+        valid = [ds.earlier_windows(i) >= k for i in idx]
+        firsts = [i - k if v else i for i, v in zip(idx, valid)]
+        points = torch.stack([torch.stack([ds[f + j * v]["points"] for j in range(k)]) for f, v in zip(firsts, valid)])
+        history = torch.stack([ds[f]["history"] for f in firsts])
+        batch["prev"] = (to_device(points.float(), device), to_device(history.float(), device),
+                         to_device(torch.tensor(valid), device))
+    return batch
 
 
 # -----------------------------------------------------------------------------
@@ -459,15 +470,17 @@ def read_loss(s, loss, interrupted):
 def train_step(s, perm):
     """One AdamW step on the batch at s.step of the epoch's order perm; returns the loss (a tensor, not read)."""
     pos = s.step % s.steps_per_epoch
-    batch = get_batch(s.train_ds, perm[pos * s.B:(pos + 1) * s.B], s.device)
+    k = s.cfg.history_rollout_k if s.cfg.model == "point2pose" else 0
+    batch = get_batch(s.train_ds, perm[pos * s.B:(pos + 1) * s.B], s.device, k)
     s.lr = s.cfg.lr * (0.5 if s.step >= s.decay_step else 1.0)
     for group in s.optimizer.param_groups:
         group["lr"] = s.lr
     inputs = batch["points"], batch["history"], batch["target"]
+    extra = {"prev": batch["prev"]} if "prev" in batch else {}
     if s.ddp is None:  # the data was checked for NaN / inf when it loaded
-        loss = s.model.loss(*inputs, generator=s.gen, check_finite=False)
+        loss = s.model.loss(*inputs, generator=s.gen, check_finite=False, **extra)
     else:
-        loss = s.ddp(*inputs, generator=s.gen, rows=s.rows, check_finite=False)
+        loss = s.ddp(*inputs, generator=s.gen, rows=s.rows, check_finite=False, **extra)
     s.optimizer.zero_grad(set_to_none=True)
     loss.backward()
     s.optimizer.step()
