@@ -1210,9 +1210,10 @@ class Point2Pose(nn.Module):
         x_noisy = self.perturb(target, i, generator)                      # (B, J, 9): the OT plan is the batch's
         return pose_loss(self.denoise(x_noisy[rows], f_px, i[rows], anchor), target[rows])
 
-    def forward(self, points, history, target, generator=None, rows=None, check_finite=True, prev=None):
-        """`loss`: DistributedDataParallel runs a module's forward, so under torchrun train.py calls the loss as this."""
-        return self.loss(points, history, target, generator, rows, check_finite, prev)
+    def forward(self, *args, **kwargs):
+        """`loss`, whatever its arguments (MOVIN's as well): DistributedDataParallel runs a module's forward, so
+        under torchrun train.py calls the loss as this."""
+        return self.loss(*args, **kwargs)
 
     @torch.no_grad()
     def sample(self, points, history, method=None, generator=None, steps=None):

@@ -1870,6 +1870,19 @@ def test_movin_shapes_through_loss_and_sample_and_a_shorter_window_runs(T):
             model.sample(P, H, **bad)
 
 
+def test_forward_is_the_loss_for_both_models_with_the_arguments_torchrun_passes():
+    """DistributedDataParallel calls forward: it must take what train.py gives loss (rows, check_finite, and
+    Point2Pose's prev) and return the same number."""
+    P, H, X = batch(3, 4, 64)
+    prev = (P[:, None].expand(-1, 2, -1, -1, -1), H, torch.tensor([True, False, True]))
+    for cfg, extra in ((Point2PoseConfig(N=64, **MOVIN_SMALL), {}),
+                       (Point2PoseConfig(history_self_p=1.0, history_rollout_k=2, **SMALL), {"prev": prev})):
+        model = point2pose.build_model(cfg)
+        args = dict(rows=slice(0, 2), check_finite=False, **extra)
+        assert torch.equal(model(P, H, X, generator=torch.Generator().manual_seed(0), **args),
+                           model.loss(P, H, X, generator=torch.Generator().manual_seed(0), **args))
+
+
 def test_movin_gaussian_kl_is_zero_for_equal_gaussians_and_matches_torch():
     g = torch.Generator().manual_seed(0)
     mq, lq, mp, lp = (torch.randn(5, 7, generator=g) for _ in range(4))
