@@ -1096,9 +1096,7 @@ class Point2Pose(nn.Module):
             return history
         B, dev = history.shape[0], history.device
         u = 2 * torch.rand(B, generator=generator, device=dev)
-        chosen = torch.rand(B, generator=generator, device=dev) < p
-        sel = torch.zeros(B, dtype=torch.bool, device=dev)
-        sel[rows] = chosen[rows]                                            # the chosen windows of this call
+        sel = self._chosen_windows(B, rows, generator, dev)
         if not sel.any():
             return history
         r = sel[rows]                                                       # the chosen rows among points'
@@ -1108,6 +1106,14 @@ class Point2Pose(nn.Module):
         history = history.clone()
         history[sel] += u[sel].view(-1, 1, 1, 1) * (x_pred - target[sel])[:, None]
         return history
+
+    def _chosen_windows(self, B, rows, generator, dev):
+        """(B,) bool: the windows of this call's rows that history_self_p picks. Each window of the whole batch
+        draws, so data-parallel processes draw alike and each keeps its own rows."""
+        chosen = torch.rand(B, generator=generator, device=dev) < self.cfg.history_self_p
+        sel = torch.zeros(B, dtype=torch.bool, device=dev)
+        sel[rows] = chosen[rows]
+        return sel
 
     @torch.no_grad()
     def rollout_history(self, history, prev, rows, generator=None):
@@ -1126,9 +1132,7 @@ class Point2Pose(nn.Module):
         prev_points, prev_history, valid = prev
         B, dev = history.shape[0], history.device
         seed = int(torch.randint(2 ** 62, (1,), generator=generator, device=dev))
-        chosen = (torch.rand(B, generator=generator, device=dev) < cfg.history_self_p) & valid.bool()
-        sel = torch.zeros(B, dtype=torch.bool, device=dev)
-        sel[rows] = chosen[rows]
+        sel = self._chosen_windows(B, rows, generator, dev) & valid
         if not sel.any():
             return history
         g = torch.Generator(device=dev).manual_seed(seed)

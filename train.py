@@ -61,9 +61,9 @@ def get_batch(ds, idx, device, k=0):
              for key in ("points", "history", "target")}
     if k:
         valid = [ds.earlier_windows(i) >= k for i in idx]
-        firsts = [i - k if v else i for i, v in zip(idx, valid)]
-        points = torch.stack([torch.stack([ds[f + j * v]["points"] for j in range(k)]) for f, v in zip(firsts, valid)])
-        history = torch.stack([ds[f]["history"] for f in firsts])
+        before = [range(i - k, i) if v else [i] * k for i, v in zip(idx, valid)]   # (B, k) window indices
+        points = torch.stack([torch.stack([ds[w]["points"] for w in ws]) for ws in before])
+        history = torch.stack([ds[ws[0]]["history"] for ws in before])
         batch["prev"] = (to_device(points.float(), device), to_device(history.float(), device),
                          to_device(torch.tensor(valid), device))
     return batch
