@@ -49,6 +49,8 @@ class Point2PoseConfig:
     d_model: int = _f(128, "width of the temporal / spatial MHSA")
     n_head: int = _f(4, "heads in every attention")
     k_p: int = _f(128, "k_p: F_p^st width")
+    joint_cloud: bool = _f(False, "not in the paper: each joint's query (a learned vector plus F_x) cross-attends "
+                                  "to the T x G cloud tokens; the result is added to Duplicate(F_p^st, J)")
     # joint-wise pose-point feature encoder (subsec:method_imu_enc)
     gcn_width: int = _f(64, "ST-GCN channels")
     gcn_blocks: int = _f(2, "ST-GCN blocks")
@@ -520,6 +522,11 @@ class PointEncoder(nn.Module):
         self.temporal = AttnBlock(cfg.d_model, cfg.n_head)
         self.spatial = AttnBlock(cfg.d_model, cfg.n_head)
         self.head = nn.Sequential(nn.LayerNorm(cfg.d_model), nn.Linear(cfg.d_model, cfg.k_p))
+        if cfg.joint_cloud:
+            self.joint_attn = AttnBlock(cfg.d_model, cfg.n_head)
+            self.joint_head = nn.Sequential(nn.LayerNorm(cfg.d_model), nn.Linear(cfg.d_model, cfg.k_p))
+            nn.init.zeros_(self.joint_head[1].weight)                     # starts as the paper's Duplicate(F_p^st, J)
+            nn.init.zeros_(self.joint_head[1].bias)
 
     def group(self, points):
         """The per-frame neighbourhoods: Point-BERT patch indices (FPS centres and their M nearest points) and
@@ -560,8 +567,10 @@ class PointEncoder(nn.Module):
             feats.append(f_global[:, None].expand(-1, centres.shape[1], -1))  # Duplicate(F_global, G)
         return self.proj(torch.cat(feats, -1)) + self.pos_s(centres)      # F_p (B, G, k3) -> (B, G, d)
 
-    def window(self, x):
-        """eq:spatio_temporal_attn on the tokens of T consecutive frames (B, T, G, d) -> F_p^st (B, k_p)."""
+    def window(self, x, queries=None):
+        """eq:spatio_temporal_attn on the tokens of T consecutive frames (B, T, G, d) -> F_p^st (B, k_p).
+        queries (B, J, d) (joint_cloud, not in the paper): each joint's query cross-attends to the T x G tokens
+        -> F_p (B, J, k_p) = Duplicate(F_p^st, J) + a per-joint part, zero at initialisation."""
         cfg = self.cfg
         B, T, G, _ = x.shape
         x = x + self.pos_t[cfg.T - T:, None]
@@ -575,15 +584,20 @@ class PointEncoder(nn.Module):
             x = x.mean(2, keepdim=True)
         else:
             x = self.spatial(x.reshape(B * T_, G, -1)).view(B, T_, G, -1)  # attention over G, per frame
-        return self.head(maxpool(x.flatten(1, 2), 1))                     # F_p^st (B, k_p)
+        x = x.flatten(1, 2)                                               # (B, T_ G_, d)
+        f_p_st = self.head(maxpool(x, 1))                                 # F_p^st (B, k_p)
+        if queries is None:
+            return f_p_st
+        return f_p_st[:, None] + self.joint_head(self.joint_attn(queries, x))   # (B, J, k_p)
 
-    def forward(self, points, groups=None):
-        """points (B, T, N, 3), groups from `group` with each value (B, T, ...) (None: found here) -> F_p^st (B, k_p)."""
+    def forward(self, points, groups=None, queries=None):
+        """points (B, T, N, 3), groups from `group` with each value (B, T, ...) (None: found here) -> F_p^st (B, k_p)
+        (with queries: `window`'s (B, J, k_p))."""
         B, T, N, _ = points.shape
         flat = points.reshape(B * T, N, 3)
         groups = self.group(flat) if groups is None else {k: v.flatten(0, 1) for k, v in groups.items()}
         tokens = self.frame_tokens(flat, groups)                          # (BT, G, d)
-        return self.window(tokens.view(B, T, *tokens.shape[1:]))
+        return self.window(tokens.view(B, T, *tokens.shape[1:]), queries)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -948,6 +962,9 @@ class Point2Pose(nn.Module):
         self.point_encoder = PointEncoder(cfg)
         self.history_encoder = None if cfg.no_pose_point else PoseHistoryEncoder(cfg)
         k_px = cfg.k_p + (0 if cfg.no_pose_point else cfg.k_x)
+        if cfg.joint_cloud:
+            self.joint_query = nn.Parameter(torch.randn(cfg.J, cfg.d_model))
+            self.joint_query_x = None if cfg.no_pose_point else nn.Linear(cfg.k_x, cfg.d_model)
         if cfg.joint_denoiser:                                            # ablation (f)
             self.denoiser_X = Denoiser(cfg, 9, k_px, residual=False)
         else:
@@ -1007,9 +1024,14 @@ class Point2Pose(nn.Module):
             groups = None if groups is None else {k: v[:, -1:] for k, v in groups.items()}
             tokens = None if tokens is None else tokens[:, -1:]
         pe = self.point_encoder
-        f_p_st = pe.window(tokens) if tokens is not None else pe(points, groups)
-        f_p = f_p_st[:, None].expand(-1, self.cfg.J, -1)                   # Duplicate(F_p^st, J): (B, J, k_p)
         f_x = None if self.history_encoder is None else self.history_encoder(history)   # (B, J, k_x)
+        q = None
+        if self.cfg.joint_cloud:                                          # joint j's query: its vector + F_x
+            q = self.joint_query.expand(history.shape[0] if f_x is None else f_x.shape[0], -1, -1)
+            q = q if f_x is None else q + self.joint_query_x(f_x)         # (B, J, d)
+        f_p = pe.window(tokens, q) if tokens is not None else pe(points, groups, q)
+        if q is None:
+            f_p = f_p[:, None].expand(-1, self.cfg.J, -1)                 # Duplicate(F_p^st, J): (B, J, k_p)
         return f_p if f_x is None else torch.cat([f_x, f_p], -1)
 
     def group_frames(self, points):
@@ -1696,10 +1718,10 @@ def config_to_dict(cfg):
 def config_from_dict(d):
     """Rebuild a Point2PoseConfig from a checkpoint's dict; ValueError names the first bad field. A checkpoint
     written before MOVIN existed is a Point2Pose one: `model` and MOVIN's own fields may be absent (they change
-    nothing in a Point2Pose model), and so may history_self_p and history_rollout_k, whose defaults (off) are how
+    nothing in a Point2Pose model), and so may history_self_p, history_rollout_k and joint_cloud, whose defaults (off) are how
     such a file trained."""
     fields = {f.name: f for f in dataclasses.fields(Point2PoseConfig)}
-    d = {"history_self_p": 0.0, "history_rollout_k": 0, **d}
+    d = {"history_self_p": 0.0, "history_rollout_k": 0, "joint_cloud": False, **d}
     if d.get("model", "point2pose") == "point2pose":
         d = {"model": "point2pose", **{k: _field_default(fields[k]) for k in ("z_dim", "beta", "experts")}, **d}
     for k in d:

@@ -367,6 +367,29 @@ def test_ablation_e_ignores_the_pose_history():
     assert torch.equal(a, b)                                             # nor through the heading frame
 
 
+def test_joint_cloud_starts_as_the_papers_duplicated_feature_then_gives_each_joint_its_own():
+    """joint_cloud (not in the paper): F_p = Duplicate(F_p^st, J) + each joint's cross-attention to the cloud
+    tokens, whose output layer starts at zero; it trains and samples like the paper's model."""
+    torch.manual_seed(0)
+    plain, model = Point2Pose(Point2PoseConfig(**SMALL)), Point2Pose(Point2PoseConfig(joint_cloud=True, **SMALL))
+    missing, unexpected = model.load_state_dict(plain.state_dict(), strict=False)
+    assert not unexpected and all(k.startswith(("joint_query", "point_encoder.joint_")) for k in missing)
+    P, H, X = batch(3, 4, 64)
+    assert torch.allclose(model.encode(P, H), plain.encode(P, H), atol=1e-6)
+    f_p = plain.encode(P, H)[..., SMALL["k_x"]:]
+    assert torch.equal(f_p, f_p[:, :1].expand_as(f_p))                   # every joint the same vector
+    loss = model.loss(P, H, X)
+    loss.backward()
+    assert model.point_encoder.joint_head[1].weight.grad.abs().sum() > 0
+    assert model.joint_query.grad is None or model.joint_query.grad.abs().sum() == 0   # behind a zero layer
+    with torch.no_grad():
+        torch.nn.init.normal_(model.point_encoder.joint_head[1].weight, std=0.1)
+    f_p = model.encode(P, H)[..., SMALL["k_x"]:]
+    assert (f_p - f_p[:, :1]).abs().amax(-1)[:, 1:].min() > 1e-3         # now no two joints alike
+    assert not torch.allclose(f_p, model.encode(P + 0.05 * torch.randn_like(P), H)[..., SMALL["k_x"]:])
+    assert model.sample(P, H, steps=2).shape == (3, 24, 9)
+
+
 def test_rotation_denoiser_residual_flag_adds_the_noisy_rotations():
     model = Point2Pose(Point2PoseConfig(rotation_residual=True, **SMALL))
     for p in model.denoiser_R.f_w.parameters():
@@ -615,11 +638,12 @@ def windowed_rollout(model, clouds, h0, method, g, T):
     return torch.stack(hist, 1)                                           # (B, F, J, 9)
 
 
-@pytest.mark.parametrize("heading_frame", [True, False])
+@pytest.mark.parametrize("extra", [{}, {"heading_frame": False}, {"joint_cloud": True}])
 @pytest.mark.parametrize("method", ["dm", "cfm"])
 @pytest.mark.parametrize("B,frames", [(1, None), (3, None), (2, 3)])
-def test_tracker_reproduces_the_windowed_rollout(heading_frame, method, B, frames):
-    cfg = Point2PoseConfig(**{**point2pose.PRESETS["cpu"], **SMALL, "N": 64, "I": 4, "heading_frame": heading_frame})
+def test_tracker_reproduces_the_windowed_rollout(extra, method, B, frames):
+    cfg = Point2PoseConfig(**{**point2pose.PRESETS["cpu"], **SMALL, "N": 64, "I": 4, **extra})
+    heading_frame = cfg.heading_frame
     model = Point2Pose(cfg).eval()
     T = frames or cfg.T
     g = torch.Generator().manual_seed(0)
