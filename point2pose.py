@@ -1016,9 +1016,11 @@ class Point2Pose(nn.Module):
 
     def encode(self, points, history, groups=None, tokens=None):
         """eq:pc_imu_feature: F_px = [F_x; Duplicate(F_p^st, J)]. (B, T, N, 3), (B, T-1, J, 9) -> (B, J, k_px).
-        Ablation (e) drops F_x: F_px = Duplicate(F_p^st, J). groups: `group_frames` of the clouds before the
-        heading turn (None: found here); tokens (B, T, G, d): the frames' `PointEncoder.frame_tokens`, given
-        instead of points by a tracker that keeps them (points is then ignored)."""
+        Ablation (e) drops F_x: F_px = Duplicate(F_p^st, J). joint_cloud (not in the paper, README ambiguity
+        20) adds a per-joint part to Duplicate(F_p^st, J) (`PointEncoder.window`). groups: `group_frames` of the
+        clouds before the heading turn (None: found here); tokens (B, T, G, d): the frames'
+        `PointEncoder.frame_tokens`, given instead of points by a tracker that keeps them (points is then
+        ignored)."""
         if self.cfg.pc_last_frame_only:                                   # tab:supp_ablation
             points = None if points is None else points[:, -1:]
             groups = None if groups is None else {k: v[:, -1:] for k, v in groups.items()}

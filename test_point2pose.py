@@ -198,21 +198,24 @@ def test_ot_pair_is_optimal_on_tied_costs(B):
 
 def test_ot_pair_is_optimal_and_ends_when_rows_differ_by_rounding_error():
     """Near-identical x0 rows outbid each other for the same column by gaps of ~1e-16 (a price war in the row
-    reduction); the assignment must still end (here: within 20 s), and be optimal."""
+    reduction); the assignment must still end (here: within 20 s of this process's CPU time, so that a busy
+    machine does not fail it), and be optimal."""
     def hung(*_):
         raise TimeoutError("ot_pair did not end")
     g = torch.Generator().manual_seed(0)
     perms = list(itertools.permutations(range(6)))
-    signal.signal(signal.SIGALRM, hung)
-    signal.alarm(20)
-    for scale in (1e-16, 1e-13, 1e-10):
-        for _ in range(20):
-            x0 = torch.randn(1, 5, generator=g, dtype=torch.float64) + scale * torch.randn(6, 5, generator=g, dtype=torch.float64)
-            x1 = torch.randn(6, 5, generator=g, dtype=torch.float64)
-            p = ot_pair(x0, x1)
-            assert sorted(p.tolist()) == list(range(6))
-            assert plan_cost(x0, x1, p) <= min(plan_cost(x0, x1, list(q)) for q in perms) + 1e-9
-    signal.alarm(0)
+    signal.signal(signal.SIGPROF, hung)
+    signal.setitimer(signal.ITIMER_PROF, 20)
+    try:
+        for scale in (1e-16, 1e-13, 1e-10):
+            for _ in range(20):
+                x0 = torch.randn(1, 5, generator=g, dtype=torch.float64) + scale * torch.randn(6, 5, generator=g, dtype=torch.float64)
+                x1 = torch.randn(6, 5, generator=g, dtype=torch.float64)
+                p = ot_pair(x0, x1)
+                assert sorted(p.tolist()) == list(range(6))
+                assert plan_cost(x0, x1, p) <= min(plan_cost(x0, x1, list(q)) for q in perms) + 1e-9
+    finally:
+        signal.setitimer(signal.ITIMER_PROF, 0)
 
 
 def test_ot_pair_of_non_finite_points_is_a_permutation():
@@ -1137,9 +1140,9 @@ def test_dataset_is_deterministic_for_a_seed_and_n_changes_without_rebuilding(ti
             torch.testing.assert_close(a[key], b[key], atol=0, rtol=0)
     path = [os.path.join(tiny_root, f) for f in os.listdir(tiny_root) if f.endswith("views1_v%d.npz" % data.VERSION)][0]
     mtime = os.path.getmtime(path)
-    t0 = time.time()
+    t0 = time.process_time()                                              # CPU time: a busy machine does not fail it
     ds = data.ToyMVPose3D("train", T=3, N=32, size="tiny", root=tiny_root)
-    assert time.time() - t0 < 5 and os.path.getmtime(path) == mtime
+    assert time.process_time() - t0 < 5 and os.path.getmtime(path) == mtime
     assert ds[0]["points"].shape == (3, 32, 3)
 
 
