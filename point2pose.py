@@ -1029,8 +1029,9 @@ class Point2Pose(nn.Module):
         f_x = None if self.history_encoder is None else self.history_encoder(history)   # (B, J, k_x)
         q = None
         if self.cfg.joint_cloud:                                          # joint j's query: its vector + F_x
-            q = self.joint_query.expand(history.shape[0] if f_x is None else f_x.shape[0], -1, -1)
-            q = q if f_x is None else q + self.joint_query_x(f_x)         # (B, J, d)
+            q = self.joint_query.expand(history.shape[0], -1, -1)         # (B, J, d)
+            if f_x is not None:
+                q = q + self.joint_query_x(f_x)
         f_p = pe.window(tokens, q) if tokens is not None else pe(points, groups, q)
         if q is None:
             f_p = f_p[:, None].expand(-1, self.cfg.J, -1)                 # Duplicate(F_p^st, J): (B, J, k_p)
