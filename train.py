@@ -61,9 +61,9 @@ def get_batch(ds, idx, device, k=0):
              for key in ("points", "history", "target")}
     if k:
         valid = [ds.earlier_windows(i) >= k for i in idx]
-        before = [range(i - k, i) if v else [i] * k for i, v in zip(idx, valid)]   # (B, k) window indices
-        points = torch.stack([torch.stack([ds[w]["points"] for w in ws]) for ws in before])
-        history = torch.stack([ds[ws[0]]["history"] for ws in before])
+        before = [[ds[w] for w in range(i - k, i)] if v else [it] * k for i, v, it in zip(idx, valid, items)]  # (B, k)
+        points = torch.stack([torch.stack([torch.as_tensor(it["points"]) for it in its]) for its in before])
+        history = torch.stack([torch.as_tensor(its[0]["history"]) for its in before])
         batch["prev"] = (to_device(points.float(), device), to_device(history.float(), device),
                          to_device(torch.tensor(valid), device))
     return batch
