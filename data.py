@@ -361,14 +361,20 @@ def running_circle(m):
 
 def free_motion(m):
     """Smooth random motion inside the comfortable joint ranges (_FREE): every joint axis follows its own
-    band-limited signal (0.2-2 Hz) mixed with one shared by its limb group (coordination); some takes add a
-    crouch, sit or kneel (pelvis down to about 0.4 m), a forward bend, or a walk along a random path."""
+    band-limited signal (0.2-2 Hz) mixed with one shared by its limb group (coordination), about a posture the
+    take holds (torso and arms anywhere in their ranges, the spine bending as one); some takes add a crouch, sit
+    or kneel (pelvis down to about 0.4 m), a forward bend, or a walk along a random path."""
     rng, t = m.rng, m.t
     groups = np.zeros((J, 3), int)                                  # 0 torso/head, 1 left arm, 2 right arm, 3 legs
     groups[[13, 16, 18, 20, 22]], groups[[14, 17, 19, 21, 23]], groups[_LEGS] = 1, 2, 3
     shared = smooth_noise(rng, t, 4)[:, groups] * rng.choice([-1, 1], (J, 3))   # (F, J, 3)
     u = 0.5 * smooth_noise(rng, t, J * 3).reshape(-1, J, 3) + 0.5 * shared     # within [-1, 1]
-    m.A += _free_angles(u)
+    # a posture held through the take, about which the torso and arms move: without it they stay near the
+    # middle of their ranges (an arm overhead while the other hangs, or a side bend, almost never occur);
+    # the spine's three joints share one posture
+    c = rng.uniform(-0.8, 0.8, (J, 3))
+    c[[6, 9]], c[_LEGS] = c[3], 0
+    m.A += _free_angles(c + (1 - np.abs(c)) * u)
     slow = 0.5 + 0.5 * smooth_noise(rng, t, 3, 0.1, 0.4)             # (F, 3) within [0, 1]
     level = rng.uniform(0.5, 1.0) * (0.9 + 0.2 * (slow[:, 0] - 0.5))    # a depth that drifts, within [0, 1]
     kind = rng.choice(["stand", "crouch", "kneel", "bend", "walk"], p=[0.25, 0.2, 0.15, 0.15, 0.25])
@@ -879,7 +885,7 @@ def gpc_check(n_frames=120, noise=0.01, stray=0.01, edge=0.5, seed=0):
 # -----------------------------------------------------------------------------
 # ToyMVPose3D: build, cache, load
 
-VERSION = 5
+VERSION = 6
 SPLITS = ("train", "val", "test", "novel_sensor")
 # train: many short takes, each its own subject, family (SEEN_FAMILIES, free motion a third of them) and random
 # sensor; val: the seen families, sensor 0; test: every family, sensor 0 (the paper's single view, long enough

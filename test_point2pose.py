@@ -930,6 +930,19 @@ def test_free_motion_is_band_limited_and_reaches_crouching_and_kneeling():
     assert min(pelvis) < 0.5 and np.median(pelvis) > 0.7           # down to a crouch, mostly upright
 
 
+def test_free_motion_holds_postures_at_the_ends_of_the_torso_and_arm_ranges():
+    """Not only the middles of the ranges: one hand above the head while the other is below its shoulder, and
+    the spine bent to the side by over 0.3 rad (its three joints as one), each in a good part of the frames."""
+    asym, side = [], []
+    for sid in range(1, 41):
+        R, _, P = _motion_check("free_motion", data.make_subject(sid), sid, F=90)
+        up = P[:, [22, 23], 2] > P[:, 15:16, 2]                    # a hand above the head
+        down = P[:, [22, 23], 2] < P[:, [16, 17], 2]               # a hand below its shoulder
+        asym.append((up[:, 0] & down[:, 1]) | (up[:, 1] & down[:, 0]))
+        side.append(np.abs(np.arcsin(np.clip(R[:, [3, 6, 9], 0, 2], -1, 1)).sum(1)) > 0.3)   # R = Rx Ry Rz: ry
+    assert np.mean(asym) > 0.2 and np.mean(side) > 0.3, (np.mean(asym), np.mean(side))
+
+
 def test_random_sensors_keep_the_body_in_view_and_novel_ones_are_apart():
     sub = data.make_subject(8)
     lo, hi = data.NOVEL_AZIMUTH
