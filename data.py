@@ -546,14 +546,19 @@ def draw_sensor(rng, body, novel=False):
 def ray_capsules(C, rays, ends, radii):
     """Depth of the first hit of rays C + t d (rays (R, 3) with unit depth, one origin C) on capsules ends (K, 2, 3),
     radii (K,), inf on a miss: cylinder, else the nearer end's sphere, in closed form. Dot products with the
-    common origin are matrix products, so the (R, K) work is a few elementwise operations."""
+    common origin are matrix products; the closed form then runs only on the (ray, capsule) pairs whose line
+    passes within a capsule's bounding sphere (a few of the R x K)."""
     n = np.linalg.norm(rays, axis=1)
     rd = rays / n[:, None]                                          # (R, 3) unit directions
     pa, pb = ends[:, 0], ends[:, 1]                                 # (K, 3)
     ba, oa, ob = pb - pa, C - pa, C - pb
     baba, baoa, oaoa, obob = (ba * ba).sum(1), (ba * oa).sum(1), (oa * oa).sum(1), (ob * ob).sum(1)
     bard, rdoa, rdob = rd @ ba.T, rd @ oa.T, rd @ ob.T              # (R, K)
-    r2 = radii ** 2
+    om = (oa + ob) / 2                                              # C - the capsule's centre
+    reach = np.sqrt(baba) / 2 + radii + 1e-6                        # the bounding sphere's radius, and a margin
+    r, k = np.nonzero((om * om).sum(1) - ((rdoa + rdob) / 2) ** 2 <= reach ** 2)   # the pairs that may hit
+    baba, baoa, oaoa, obob, r2 = baba[k], baoa[k], oaoa[k], obob[k], radii[k] ** 2
+    bard, rdoa, rdob = bard[r, k], rdoa[r, k], rdob[r, k]
     a = baba - bard ** 2
     b = baba * rdoa - baoa * bard
     c = baba * oaoa - baoa ** 2 - r2 * baba
@@ -566,7 +571,9 @@ def ray_capsules(C, rays, ends, radii):
         bc = np.where(cap_a, rdoa, rdob)                            # the end caps
         hc = bc ** 2 - np.where(cap_a, oaoa, obob) + r2
         t = np.where(body, t, np.where(hc >= 0, -bc - np.sqrt(hc), np.inf))
-    return np.where(t > 0, t, np.inf).min(1) / n
+    depth = np.full(len(rd), np.inf)
+    np.minimum.at(depth, r, np.where(t > 0, t, np.inf))
+    return depth / n
 
 
 def render_depth(sensor, ends, radii, rng, noise=0.004, stray=0.001, edge=0.2):
@@ -667,8 +674,8 @@ def statistical_outlier_removal(points, k=16, std_ratio=2.0, dist=None):
     if N <= k:
         return np.ones(N, bool)
     if dist is not None:
-        d = torch.from_numpy(np.asarray(dist, np.float64)).topk(k + 1, 1, largest=False)[0]
-        d = (d.sum(1) / k).numpy()                                  # the k + 1 smallest hold itself, at distance 0
+        d = np.sort(np.partition(dist, k, axis=1)[:, :k + 1], 1)  # the k + 1 smallest hold itself, at distance 0
+        d = d.astype(np.float64).sum(1) / k
     else:
         d = knn_mean_distance(np.asarray(points, np.float64), k)
     return d <= d.mean() + std_ratio * d.std(ddof=1)
@@ -1570,13 +1577,24 @@ def main(argv=None):
     if args.show:
         show(args.show)
     if args.build:
-        size = "full" if args.full else args.size
         t0 = time.time()
-        for split in SPLITS:
-            ds = ToyMVPose3D(split, size=size, views=args.views, seed=args.seed, root=args.root)
-            print(f"{split}: {ds.num_sequences} sequences, {len(ds)} windows (T = 4), {ds.n_padded} frames padded "
-                  f"to N = 256", file=sys.stderr)
+        jobs = [(split, "full" if args.full else args.size, args.views, args.seed, args.root) for split in SPLITS]
+        print(_load_split(jobs[1]), file=sys.stderr)               # val, the smallest, builds the cache
+        with mp.get_context("fork").Pool(2) as pool:                # the others' FPS on both cores
+            for line in pool.imap(_load_split, [jobs[0], jobs[2:]]):
+                print(line, file=sys.stderr)
         print(f"done in {time.time() - t0:.0f} s", file=sys.stderr)
+
+
+def _load_split(jobs):
+    """`--build`: load (and so cache) the splits of jobs, one (split, size, views, seed, root) or a list of
+    them; -> their summary lines."""
+    lines = []
+    for split, size, views, seed, root in jobs if isinstance(jobs, list) else [jobs]:
+        ds = ToyMVPose3D(split, size=size, views=views, seed=seed, root=root)
+        lines.append(f"{split}: {ds.num_sequences} sequences, {len(ds)} windows (T = 4), {ds.n_padded} frames "
+                     f"padded to N = 256")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

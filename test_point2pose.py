@@ -1004,6 +1004,36 @@ def test_depth_rendering_is_closest_surface_with_self_occlusion():
     assert abs(clean[v, u] - (pz[2] - 0.1)) < 0.02                 # the nearer sphere hides the farther one
 
 
+def test_ray_casting_finds_the_first_surface_crossing_of_a_march_along_each_ray():
+    """ray_capsules against a brute-force reference: march each ray in 1 mm steps of depth and take the first
+    depth at which capsule_sdf turns negative; a third of the pixels of an image, rays that only graze a capsule
+    set aside."""
+    rng = np.random.default_rng(3)
+    s = data.make_sensors(0.25)[1]
+    C = s["T_ext"][:3, 3]
+    centre = np.array([0.0, 0.0, 1.0])
+    ends = centre + rng.normal(0, 0.35, (9, 2, 3))                  # crossing and overlapping capsules
+    ends[0, 1] = ends[0, 0]                                         # one of them a sphere
+    radii = rng.uniform(0.04, 0.15, 9)
+    rays = s["rays"][::3]                                           # every third pixel
+    got = data.ray_capsules(C, rays, ends, radii)                   # (R,) depth along the optical axis
+    step = 0.001
+    z = (ends.reshape(-1, 3) - C) @ s["T_ext"][:3, :3][:, 2]        # the ends' depths: march a little beyond them
+    depths = np.arange(z.min() - 0.3, z.max() + 0.3, step)
+    want, graze = np.full(len(got), np.inf), np.zeros(len(got), bool)
+    for r in range(len(got)):
+        sdf = data.capsule_sdf(C + depths[:, None] * rays[r], ends, radii)
+        inside = np.flatnonzero(sdf <= 0)
+        if len(inside):
+            want[r] = depths[inside[0]]
+        graze[r] = 0 < sdf.min() < 0.002 or 0 < len(inside) < 5
+    ok = ~graze
+    assert np.isfinite(want[ok]).sum() > 100 and (~np.isfinite(want[ok])).sum() > 100   # hits and misses both
+    assert np.array_equal(np.isfinite(got[ok]), np.isfinite(want[ok]))
+    hit = ok & np.isfinite(want)
+    assert np.abs(got[hit] - want[hit]).max() < 2 * step
+
+
 def test_segment_human_recall_at_least_90_and_precision_at_least_98_percent():
     kept, visible, on_body, total = 0, 0, 0, 0
     for s, depth, clean, mask, ends, radii in _rendered_frames():
