@@ -1579,18 +1579,18 @@ def main(argv=None):
     if args.build:
         t0 = time.time()
         jobs = [(split, "full" if args.full else args.size, args.views, args.seed, args.root) for split in SPLITS]
-        print(_load_split(jobs[1]), file=sys.stderr)               # val, the smallest, builds the cache
+        print(_load_split(jobs[1:2]), file=sys.stderr)             # val, the smallest, builds the cache
         with mp.get_context("fork").Pool(2) as pool:                # the others' FPS on both cores
-            for line in pool.imap(_load_split, [jobs[0], jobs[2:]]):
+            for line in pool.imap(_load_split, [jobs[:1], jobs[2:]]):
                 print(line, file=sys.stderr)
         print(f"done in {time.time() - t0:.0f} s", file=sys.stderr)
 
 
 def _load_split(jobs):
-    """`--build`: load (and so cache) the splits of jobs, one (split, size, views, seed, root) or a list of
-    them; -> their summary lines."""
+    """`--build`: load (and so cache) the splits of jobs, a list of (split, size, views, seed, root); -> their
+    summary lines."""
     lines = []
-    for split, size, views, seed, root in jobs if isinstance(jobs, list) else [jobs]:
+    for split, size, views, seed, root in jobs:
         ds = ToyMVPose3D(split, size=size, views=views, seed=seed, root=root)
         lines.append(f"{split}: {ds.num_sequences} sequences, {len(ds)} windows (T = 4), {ds.n_padded} frames "
                      f"padded to N = 256")
