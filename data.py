@@ -20,6 +20,8 @@ T frames of a window, N points, J joints, H x W depth-map pixels.
     python data.py --render-amass IN.npz ... --out OUT.npz  motion capture in, clouds out (--dataset npz:OUT.npz)
 """
 
+import argparse
+import contextlib
 import functools
 import math
 import multiprocessing as mp
@@ -32,7 +34,7 @@ import zlib
 import numpy as np
 import torch
 
-from point2pose import NONNEGATIVE, POSITIVE, SMPL_PARENTS, ArgumentParser, farthest_point_sample, number
+from point2pose import SMPL_PARENTS, farthest_point_sample
 
 # -----------------------------------------------------------------------------
 # the skeleton (SMPL's 24 joints)
@@ -837,18 +839,15 @@ def gpc(points, radius=0.1, lam=3.0, n_c=10, k=8, margin=0.1):
 def gpc_masks(clouds):
     """gpc on every cloud of a list (train.py / sample.py --gpc) -> one keep mask (sum of sizes,) bool. A cloud
     that GPC would empty keeps all its points, and their number is reported."""
-    keep, emptied, t0 = [], 0, time.time()
-    for f, c in enumerate(clouds):
+    keep, emptied, progress = [], 0, Progress(len(clouds), "GPC", unit="clouds")
+    for c in clouds:
         k = gpc(c)
         emptied += not k.any()
         keep.append(k if k.any() else np.ones(len(c), bool))
-        if len(clouds) > 1000 and (f + 1) % 500 == 0:
-            rate = (f + 1) / (time.time() - t0)
-            print(f"\rGPC: {f + 1}/{len(clouds)} clouds, {rate:.0f}/s, ETA {(len(clouds) - f - 1) / rate:.0f} s   ",
-                  end="", file=sys.stderr, flush=True)
+        progress.update()
     keep = np.concatenate(keep) if keep else np.zeros(0, bool)
-    print(f"{chr(13) if len(clouds) > 1000 else ''}GPC kept {keep.mean():.1%} of the points of {len(clouds)} clouds"
-          + (f"; {emptied} clouds it would empty are kept whole" if emptied else ""), file=sys.stderr)
+    progress.close(f"kept {keep.mean() if len(keep) else 1:.1%} of the points"
+                   + (f"; {emptied} clouds it would empty are kept whole" if emptied else ""))
     return keep
 
 
@@ -863,6 +862,7 @@ def gpc_check(n_frames=120, noise=0.01, stray=0.01, edge=0.5, seed=0):
     K, T_ext, ref = sensor["K"], sensor["T_ext"], sensor["ref_depth"]
     stats = {"raw": [], "GPC(raw)": [], "segment_human": []}
     jobs = [(sid, a) for sid in TEST_SUBJECTS for a in FAMILIES]
+    progress = Progress(n_frames, "GPC check")
     for k in range(n_frames):
         sid, a = jobs[k % len(jobs)]
         sub = make_subject(sid)
@@ -877,10 +877,9 @@ def gpc_check(n_frames=120, noise=0.01, stray=0.01, edge=0.5, seed=0):
             off = np.abs(capsule_sdf(cloud, ends, sub["radii"]))
             back = torch.cdist(surface, torch.as_tensor(cloud, dtype=torch.float32)).min(1).values.mean().item()
             stats[name].append((500 * (off.mean() + back), (off > 0.05).mean(), len(cloud)))
-        if (k + 1) % 20 == 0:
-            print(f"\rGPC check: {k + 1}/{n_frames} frames", end="", file=sys.stderr, flush=True)
+        progress.update()
+    progress.close()
     out = {name: tuple(np.mean(v, 0)) for name, v in stats.items()}
-    print(file=sys.stderr)
     print(f"sec:supp_gpc on {n_frames} noisy frames of test subjects {TEST_SUBJECTS} by sensor 0 (noise {noise * 1000:g} "
           f"mm, stray pixels {stray:.1%}, mixed edge pixels {edge:.0%}):")
     print(f"{'cloud':<15} {'chamfer to the body (mm)':>25} {'points off the body > 5 cm':>27} {'points':>7}")
@@ -973,11 +972,10 @@ def _build_job(args):
 
 
 def savez_atomic(path, **arrays):
-    """np.savez to a temporary file named for this process, then os.replace: a crash leaves no torn cache,
-    and two runs building the same cache at once do not write into one temporary file."""
-    tmp = f"{path}.{os.getpid()}.tmp.npz"
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
+    """np.savez through atomic_output: a crash leaves no torn cache, and two runs building the same cache at once
+    do not write into one temporary file. Written through a file object, so that np.savez adds no ".npz"."""
+    with atomic_output(path) as tmp, open(tmp, "wb") as f:
+        np.savez(f, **arrays)
 
 
 def read_npz(path):
@@ -1016,18 +1014,15 @@ def load_cache(path):
 def build(size="default", seed=0, views=1, path=None, workers=2):
     """Build the set of `size` with `views` sensors per take and save it as one .npz (points as int16 mm)."""
     jobs = [(size, seed, views, tk) for tk in takes(size, seed)]
-    total = sum(tk[4] for *_, tk in jobs)
-    done, t0, seqs = 0, time.time(), []
+    t0, seqs = time.time(), []
+    progress = Progress(sum(tk[4] for *_, tk in jobs), f"building ToyMVPose3D[{size}, {views} view(s)]")
     pool = mp.get_context("fork").Pool(workers) if workers > 1 else None
     for out in (map if pool is None else pool.imap)(_build_job, jobs):
         seqs.append(out)
-        done += len(out[2])
-        rate = done / (time.time() - t0)
-        print(f"\rbuilding ToyMVPose3D[{size}, {views} view(s)]: {done}/{total} frames, {rate:.0f} frames/s, "
-              f"ETA {(total - done) / rate:.0f} s   ", end="", file=sys.stderr, flush=True)
+        progress.update(len(out[2]))
     if pool is not None:
         pool.close()
-    print(file=sys.stderr)
+    progress.close()
     tk, local_R, P, clouds, sensor_xyz = zip(*seqs)
     split, sid, act, take = zip(*tk)
     clouds = [c for seq in clouds for frame in seq for c in frame]  # (frame, view) order
@@ -1040,7 +1035,7 @@ def build(size="default", seed=0, views=1, path=None, workers=2):
                  seq_take=np.array(take), seq_sensor=np.array(sensor_xyz, np.float32),
                  build_seconds=np.array(time.time() - t0))
     print(f"built {len(seqs)} sequences, {len(sizes)} frames, {sizes.mean():.0f} points per frame and view "
-          f"in {time.time() - t0:.0f} s -> {path}", file=sys.stderr)
+          f"in {fmt_time(time.time() - t0)} -> {path}", file=sys.stderr)
     return path
 
 
@@ -1057,11 +1052,10 @@ def _subsample(clouds, N, seed):
         out[i] = np.concatenate([clouds[i], clouds[i][rng.integers(0, n[i], N - n[i])]])
     big = np.flatnonzero(n >= N)
     big = big[np.argsort(n[big], kind="stable")]                    # similar sizes batched together
-    t0, threads, loud = time.time(), torch.get_num_threads(), len(big) > 2048
+    threads = torch.get_num_threads()
+    progress = Progress(len(big), f"FPS to N = {N}") if len(big) > 2048 else None   # small sets: silent
     torch.set_num_threads(1)                                        # FPS's many small ops: threads only contend
     for s in range(0, len(big), 512):
-        if loud:
-            print(f"\rFPS to N = {N}: {s}/{len(big)} frames, {time.time() - t0:.0f} s", end="", file=sys.stderr)
         ids = big[s:s + 512]
         batch = np.zeros((len(ids), n[ids].max(), 3), np.float32)
         for b, i in enumerate(ids):
@@ -1069,9 +1063,11 @@ def _subsample(clouds, N, seed):
         x = torch.from_numpy(batch)
         idx = farthest_point_sample(x, N)                           # (B, N); the copies are never chosen
         out[ids] = torch.gather(x, 1, idx[..., None].expand(-1, -1, 3)).numpy()
+        if progress is not None:
+            progress.update(len(ids))
     torch.set_num_threads(threads)
-    if loud:
-        print(f"\rFPS to N = {N}: {len(big)} frames in {time.time() - t0:.0f} s", file=sys.stderr)
+    if progress is not None:
+        progress.close()
     return out, int((n < N).sum())
 
 
@@ -1215,62 +1211,70 @@ class NpzSequences(WindowDataset):
     gpc=True filters every cloud with GPC (sec:supp_gpc) before FPS."""
 
     def __init__(self, path, T=4, N=256, seed=0, gpc=False):
-        z, sizes_of = read_npz(path), {}                            # sizes_of: letter -> (size, key it came from)
-
-        def get(key, shape, kinds, optional=False):
-            """z[key] checked against its row of NPZ_LAYOUT: the dtype kind, the shape (a letter takes its size from
-            the first key that has it), finite floats. None if optional and absent."""
-            want = f"({', '.join(map(str, shape))}{',' if len(shape) == 1 else ''}) {KINDS[kinds]}"
-            if key not in z:
-                if optional:
-                    return None
-                raise ValueError(f"{path}: missing key {key!r}, expected {key} {want} (data.NPZ_LAYOUT)")
-            x = z[key]
-            if x.dtype.kind not in kinds:
-                raise ValueError(f"{path}: {key!r} has dtype {x.dtype}, expected {want}")
-            expected = [sizes_of.get(d, (n,))[0] if isinstance(d, str) else d for n, d in zip(x.shape, shape)]
-            if x.ndim != len(shape) or list(x.shape) != expected:
-                bound = [f"{d} = {sizes_of[d][0]} from {sizes_of[d][1]!r}" for d in shape if d in sizes_of]
-                raise ValueError(f"{path}: {key!r} has shape {x.shape}, expected {want}"
-                                 + (f" with {', '.join(bound)}" if bound else ""))
-            for n, d in zip(x.shape, shape):
-                if isinstance(d, str):
-                    sizes_of.setdefault(d, (n, key))
-            if x.dtype.kind == "f" and not np.isfinite(x).all():
-                raise ValueError(f"{path}: {key!r} contains NaN or inf")
-            return x
-
+        get = functools.partial(_npz_field, path, read_npz(path), {})
         parents, joints = get("parents", ("J",), "iu"), get("joints", ("F", "J", 3), "f")
         points, sizes = get("points", ("P", 3), "f"), get("cloud_sizes", ("F",), "iu")
         seq, R = get("sequence_ids", ("F",), "iu"), get("rotations", ("F", "J", 3, 3), "f", optional=True)
         subj, act = get("subjects", ("F",), "iu", optional=True), get("actions", ("F",), "US", optional=True)
-        Jn, F = len(parents), len(joints)
-        if Jn == 0 or F == 0:
-            raise ValueError(f"{path}: no {'joints' if Jn == 0 else 'frames'} ('joints' has shape {joints.shape}), "
-                             f"expected at least one sequence of T = {T} frames")
-        if sizes.sum() != len(points) or (sizes < 1).any():
-            raise ValueError(f"{path}: 'cloud_sizes' must be >= 1 and sum to len(points) = {len(points)}, "
-                             f"got sum {sizes.sum()}, min {sizes.min()}")
-        if parents[0] != -1 or any(not 0 <= parents[j] < j for j in range(1, Jn)):
-            raise ValueError(f"{path}: 'parents' must be -1 for joint 0 and parents[j] < j, got {parents.tolist()}")
-        starts = np.r_[0, np.flatnonzero(np.diff(seq)) + 1]
-        if len(np.unique(seq[starts])) != len(starts):
-            raise ValueError(f"{path}: 'sequence_ids' must keep each sequence's frames contiguous")
-        lengths = np.diff(np.r_[starts, F])
-        if lengths.min() < T:
-            raise ValueError(f"{path}: sequence {int(seq[starts[lengths.argmin()]])} has {lengths.min()} frames, "
-                             f"fewer than T = {T}")
+        starts, lengths = _npz_sequences(path, parents, joints, points, sizes, seq, T)
         if R is not None:
             check_rotations(path, R)
         else:
             print(f"NpzSequences: {path} has no 'rotations'; using identity rotations", file=sys.stderr)
-            R = np.broadcast_to(np.eye(3), (F, Jn, 3, 3))
+            R = np.broadcast_to(np.eye(3), (len(joints), len(parents), 3, 3))
         self._joints = joints.astype(np.float32)
         self.actions = sorted({str(a) for a in act}) if act is not None else []
         self._setup(np.split(points.astype(np.float32), np.cumsum(sizes)[:-1]), pose_vector(joints, R), lengths,
                     [str(act[s]) if act is not None else "" for s in starts],
                     [int(subj[s]) if subj is not None else -1 for s in starts],
                     [f"seq{int(seq[s])}" for s in starts], parents, T, N, seed, gpc=gpc)
+
+
+def _npz_field(path, z, sizes_of, key, shape, kinds, optional=False):
+    """z[key] of the file `path` checked against its row of NPZ_LAYOUT: the dtype kind, the shape (a letter takes
+    its size from the first key that has it; sizes_of maps a letter to (size, that key) across the calls), finite
+    floats. None if optional and absent."""
+    want = f"({', '.join(map(str, shape))}{',' if len(shape) == 1 else ''}) {KINDS[kinds]}"
+    if key not in z:
+        if optional:
+            return None
+        raise ValueError(f"{path}: missing key {key!r}, expected {key} {want} (data.NPZ_LAYOUT)")
+    x = z[key]
+    if x.dtype.kind not in kinds:
+        raise ValueError(f"{path}: {key!r} has dtype {x.dtype}, expected {want}")
+    expected = [sizes_of.get(d, (n,))[0] if isinstance(d, str) else d for n, d in zip(x.shape, shape)]
+    if x.ndim != len(shape) or list(x.shape) != expected:
+        bound = [f"{d} = {sizes_of[d][0]} from {sizes_of[d][1]!r}" for d in shape if d in sizes_of]
+        raise ValueError(f"{path}: {key!r} has shape {x.shape}, expected {want}"
+                         + (f" with {', '.join(bound)}" if bound else ""))
+    for n, d in zip(x.shape, shape):
+        if isinstance(d, str):
+            sizes_of.setdefault(d, (n, key))
+    if x.dtype.kind == "f" and not np.isfinite(x).all():
+        raise ValueError(f"{path}: {key!r} contains NaN or inf")
+    return x
+
+
+def _npz_sequences(path, parents, joints, points, sizes, seq, T):
+    """The checks NpzSequences makes across its arrays (frames and joints present, cloud sizes, the skeleton's
+    order, contiguous sequences of T frames or more); -> (each sequence's first frame, their lengths)."""
+    Jn, F = len(parents), len(joints)
+    if Jn == 0 or F == 0:
+        raise ValueError(f"{path}: no {'joints' if Jn == 0 else 'frames'} ('joints' has shape {joints.shape}), "
+                         f"expected at least one sequence of T = {T} frames")
+    if sizes.sum() != len(points) or (sizes < 1).any():
+        raise ValueError(f"{path}: 'cloud_sizes' must be >= 1 and sum to len(points) = {len(points)}, "
+                         f"got sum {sizes.sum()}, min {sizes.min()}")
+    if parents[0] != -1 or any(not 0 <= parents[j] < j for j in range(1, Jn)):
+        raise ValueError(f"{path}: 'parents' must be -1 for joint 0 and parents[j] < j, got {parents.tolist()}")
+    starts = np.r_[0, np.flatnonzero(np.diff(seq)) + 1]
+    if len(np.unique(seq[starts])) != len(starts):
+        raise ValueError(f"{path}: 'sequence_ids' must keep each sequence's frames contiguous")
+    lengths = np.diff(np.r_[starts, F])
+    if lengths.min() < T:
+        raise ValueError(f"{path}: sequence {int(seq[starts[lengths.argmin()]])} has {lengths.min()} frames, "
+                         f"fewer than T = {T}")
+    return starts, lengths
 
 
 @functools.lru_cache(maxsize=8)  # read-only; sample.py --tables and the tests load each set once per process
@@ -1351,7 +1355,7 @@ def render_amass(paths, out, views=1, seed=0, fixed_sensor=False):
     random training sensors (or the fixed sensors 0..views-1), written in NPZ_LAYOUT to `out`."""
     rng = np.random.default_rng(seed)
     cols = {k: [] for k in ("points", "sizes", "joints", "rotations", "seq", "subjects", "actions")}
-    t0, done = time.time(), 0
+    t0, done, progress = time.time(), 0, Progress(len(paths), "rendering", unit="files")
     for k, path in enumerate(paths):
         local_R, root = read_amass(path)
         root[:, :2] -= root[:, :2].mean(0)
@@ -1365,7 +1369,7 @@ def render_amass(paths, out, views=1, seed=0, fixed_sensor=False):
         body = body_points(ends, subject["radii"])
         sensors = take_sensors(rng, body, views, "fixed" if fixed_sensor else "train")
         if not all(in_view(s, body) for s, _ in sensors):
-            print(f"warning: {path}: the body leaves a sensor's view in part of the clip", file=sys.stderr)
+            progress.write(f"warning: {path}: the body leaves a sensor's view in part of the clip")
         clouds = render_take(ends, subject["radii"], sensors, rng)
         for f, per in enumerate(clouds):
             cloud = np.concatenate(per)
@@ -1377,9 +1381,8 @@ def render_amass(paths, out, views=1, seed=0, fixed_sensor=False):
         cols["subjects"].append(np.full(F, subject["sid"]))
         cols["actions"].append(np.full(F, os.path.splitext(os.path.basename(path))[0]))
         done += F
-        print(f"\rrendered {k + 1}/{len(paths)} files, {done} frames, {done / (time.time() - t0):.0f} frames/s",
-              end="", file=sys.stderr, flush=True)
-    print(file=sys.stderr)
+        progress.update(info=f"{done} frames, {done / (time.time() - t0):.0f} frames/s")
+    progress.close(f"{done} frames, {done / (time.time() - t0):.0f} frames/s")
     savez_atomic(out, points=np.concatenate(cols["points"]).astype(np.float32), cloud_sizes=np.array(cols["sizes"]),
                  joints=np.concatenate(cols["joints"]).astype(np.float32),
                  rotations=np.concatenate(cols["rotations"]).astype(np.float32), parents=np.array(PARENTS),
@@ -1391,6 +1394,12 @@ def render_amass(paths, out, views=1, seed=0, fixed_sensor=False):
 
 # -----------------------------------------------------------------------------
 # plots
+
+def savefig_atomic(fig, path, dpi):
+    """fig.savefig through atomic_output, in the format of path's extension (PNG without one)."""
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp, dpi=dpi, format=os.path.splitext(path)[1][1:].lower() or "png")
+
 
 def plot_skeleton(ax, joints, parents, color, label=None):
     """Draw a skeleton (J, 3) on a 3D axis: a line per bone, a dot per joint."""
@@ -1431,7 +1440,7 @@ def save_prediction_png(path, frames, parents):
         _draw_frame(ax, fr["points"], fr.get("pred"), fr.get("gt"), parents, fr.get("title", ""))
     fig.axes[0].legend(fontsize=6, loc="upper left")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    savefig_atomic(fig, path, dpi=110)
     plt.close(fig)
 
 
@@ -1456,7 +1465,8 @@ def save_side_by_side_gif(path, points_seq, preds, gt_seq, parents, fps=10):
             _draw_frame(ax, points_seq[f], pred[f], None if gt_seq is None else gt_seq[f], parents,
                         f"{name}, frame {f}" if name else f"frame {f}")
 
-    FuncAnimation(fig, draw, frames=len(points_seq)).save(path, writer=PillowWriter(fps=fps))
+    with atomic_output(path) as tmp:                               # Pillow goes by the extension, which tmp keeps
+        FuncAnimation(fig, draw, frames=len(points_seq)).save(tmp, writer=PillowWriter(fps=fps))
     plt.close(fig)
 
 
@@ -1476,7 +1486,7 @@ def save_drift_png(path, curves, title):
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    savefig_atomic(fig, path, dpi=110)
     plt.close(fig)
 
 
@@ -1499,7 +1509,7 @@ def save_table_bars(path, title, panels):
         ax.grid(axis="x", alpha=0.3)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    savefig_atomic(fig, path, dpi=110)
     plt.close(fig)
 
 
@@ -1535,7 +1545,7 @@ def show(path, subject=43, actions=("walking_in_place", "kick", "sit_to_stand", 
                  "its segmented cloud\n(alg:subject_extraction_concise_hs) with the skeleton (middle), the cloud of "
                  "a random training sensor (right)", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    savefig_atomic(fig, path, dpi=90)
     plt.close(fig)
     print(f"saved {path}")
 
@@ -1548,14 +1558,14 @@ def build_parser():
     ap.add_argument("--full", action="store_true", help="same as --size full (MVPose3D's scale; hours)")
     ap.add_argument("--views", type=int, default=1, choices=(1, 2, 3, 4), help="sensors per take, fused (default: 1)")
     ap.add_argument("--root", default="data_cache", help="cache folder")
-    ap.add_argument("--seed", type=number(NONNEGATIVE), default=0,
+    ap.add_argument("--seed", type=NONNEGATIVE, default=0,
                     help="seed of the whole set, or of --render-amass's bodies and sensors")
     ap.add_argument("--show", metavar="PATH", help="save a PNG of depth maps, segmented clouds and skeletons")
     ap.add_argument("--render-amass", nargs="+", metavar="IN.npz", help="SMPL pose files (AMASS layout: poses, trans, "
                     "mocap_framerate), one sequence each, rendered by the toy's bodies and sensors")
     ap.add_argument("--out", metavar="OUT.npz", help="--render-amass: the output, in the layout of NpzSequences")
     ap.add_argument("--fixed-sensor", action="store_true", help="--render-amass: the fixed sensors, not random ones")
-    ap.add_argument("--gpc-check", type=number(POSITIVE), metavar="FRAMES", help="measure GPC (sec:supp_gpc) on "
+    ap.add_argument("--gpc-check", type=POSITIVE, metavar="FRAMES", help="measure GPC (sec:supp_gpc) on "
                     "FRAMES noisy frames: the chamfer distance to the body surface before and after")
     return ap
 
@@ -1583,7 +1593,7 @@ def main(argv=None):
         with mp.get_context("fork").Pool(2) as pool:                # the others' FPS on both cores
             for line in pool.imap(_load_split, [jobs[:1], jobs[2:]]):
                 print(line, file=sys.stderr)
-        print(f"done in {time.time() - t0:.0f} s", file=sys.stderr)
+        print(f"done in {fmt_time(time.time() - t0)}", file=sys.stderr)
 
 
 def _load_split(jobs):
@@ -1595,6 +1605,159 @@ def _load_split(jobs):
         lines.append(f"{split}: {ds.num_sequences} sequences, {len(ds)} windows (T = 4), {ds.n_padded} frames "
                      f"padded to N = 256")
     return "\n".join(lines)
+
+
+# -----------------------------------------------------------------------------
+# Command-line helpers (not in the paper): shared by data.py, train.py and sample.py
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse whose errors are one line, 'error: ...' and exit code 2 (--help shows the usage)."""
+
+    def error(self, message):
+        self.exit(2, f"error: {message}\n")
+
+
+def number(lo=None, hi=None, integer=True, open_lo=False):
+    """argparse type= that parses an int (or a float with integer=False) and refuses non-finite values and values
+    outside [lo, hi], or (lo, hi] with open_lo (None: no bound), so a bad value is one error line before any data
+    loads or any file is written."""
+    kind = "an integer" if integer else "a finite number"
+    if lo is None:
+        bounds = "" if hi is None else f" <= {hi:g}"
+    elif hi is None:
+        bounds = f" {'>' if open_lo else '>='} {lo:g}"
+    else:
+        bounds = f" in {'(' if open_lo else '['}{lo:g}, {hi:g}]"
+
+    def parse(s):
+        try:
+            x = int(s) if integer else float(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {'an integer' if integer else 'a number'}, got {s!r}") from None
+        above = lo is None or x > lo or (x == lo and not open_lo)
+        if not (math.isfinite(x) and above and (hi is None or x <= hi)):
+            raise argparse.ArgumentTypeError(f"must be {kind}{bounds}, got {s}")
+        return x
+    parse.__name__ = "int" if integer else "float"                 # argparse's "invalid int value" reads well
+    return parse
+
+
+POSITIVE, NONNEGATIVE = number(1), number(0)
+
+
+def fmt_time(s):
+    """Seconds as 4m05s, or 1h02m past an hour (progress lines and ETAs)."""
+    s = int(max(s, 0))
+    return f"{s // 3600}h{s // 60 % 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
+
+
+class Progress:
+    """The progress of a long loop: desc, count/total, rate (unit/s), ETA and the caller's info. On a terminal one
+    line redrawn in place (a carriage return, at most ten times a second); in a file or a pipe a full line at most
+    every `every` seconds, so that logs hold short lines only. close prints the final line: count, total time,
+    rate. write prints a line of its own (a warning) without breaking the progress line."""
+
+    def __init__(self, total, desc, unit="frames", stream=None, every=10.0):
+        self.total, self.desc, self.unit, self.n, self.t0 = total, desc, unit, 0, time.time()
+        self.stream = sys.stderr if stream is None else stream
+        self.tty = self.stream.isatty()
+        self.every, self.last, self.width = 0.1 if self.tty else every, self.t0, 0
+
+    def _rate(self):
+        """(seconds since the start, the rate, the rate as text)."""
+        dt = time.time() - self.t0
+        r = self.n / dt if dt > 0 else 0.0
+        return dt, r, f"{r:.{1 if r < 100 else 0}f} {self.unit}/s"
+
+    def _show(self, middle, info, final=False):
+        text = f"{self.desc}: {self.n}/{self.total} {self.unit}{middle}" + (f", {info}" if info else "")
+        if self.tty:                                                # over the last line, blanking what it had more
+            self.stream.write("\r" + text.ljust(self.width) + ("\n" if final else ""))
+            self.width = 0 if final else len(text)
+        else:
+            self.stream.write(text + "\n")
+        self.stream.flush()
+
+    def update(self, n=1, info=""):
+        self.n += n
+        if time.time() - self.last >= self.every:
+            self.last = time.time()
+            _, r, rate = self._rate()
+            self._show(f", {rate}, ETA {fmt_time((self.total - self.n) / r) if r > 0 else '?'}", info)
+
+    def write(self, line):
+        if self.width:                                              # a line drawn in place: blank it first
+            self.stream.write("\r" + " " * self.width + "\r")
+            self.width, self.last = 0, -math.inf                    # the next update draws it again
+        self.stream.write(line + "\n")
+        self.stream.flush()
+
+    def close(self, info=""):
+        dt, _, rate = self._rate()
+        self._show(f" in {fmt_time(dt)}, {rate}", info, final=True)
+
+
+@contextlib.contextmanager
+def atomic_output(path):
+    """A temporary path beside `path`, moved onto it (os.replace) when the block succeeds and removed when it fails
+    (KeyboardInterrupt too): a crash never leaves a torn file at path. The name holds the process id, so two runs
+    writing one path do not share it, and keeps path's extension, for writers that go by it (Pillow, matplotlib)."""
+    base, ext = os.path.splitext(path)
+    tmp = f"{base}.{os.getpid()}.tmp{ext}"
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.remove(tmp)
+        raise
+
+
+def resolve_device(name):
+    """--device: auto is cuda where torch sees a GPU, else cpu; one error line for cuda without a GPU."""
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("error: --device cuda but torch.cuda.is_available() is False")
+    return name
+
+
+def probe_dir(d):
+    """Create directory d if needed, write and remove a probe file; raises OSError where d is not writable."""
+    os.makedirs(d, exist_ok=True)
+    probe = os.path.join(d, f".probe.{os.getpid()}")
+    with open(probe, "w") as f:
+        f.write("probe\n")
+    os.remove(probe)
+
+
+def bench_clock(device):
+    """The clock of the benches: on CUDA the wall clock; on the CPU the process's CPU time, which on a shared
+    machine leaves out the other programs' turns (with --threads 1 it is the wall time of an idle machine)."""
+    return time.perf_counter if torch.device(device).type == "cuda" else time.process_time
+
+
+def time_call(fn, device="cpu", min_time=0.5, min_runs=3, warmup=1):
+    """Seconds of each call of fn() on `bench_clock(device)`, a list: `warmup` untimed calls, then at least
+    min_runs calls and min_time seconds in all, each synced on CUDA. Report the median (`median`)."""
+    clock, cuda = bench_clock(device), torch.device(device).type == "cuda"
+    for _ in range(warmup):
+        fn()
+    times, end = [], clock() + min_time
+    while len(times) < min_runs or clock() < end:
+        if cuda:
+            torch.cuda.synchronize(device)
+        t0 = clock()
+        fn()
+        if cuda:
+            torch.cuda.synchronize(device)
+        times.append(clock() - t0)
+    return times
+
+
+def median(xs):
+    """The median of a list of numbers (the upper one of the middle two for an even count)."""
+    return sorted(xs)[len(xs) // 2]
 
 
 if __name__ == "__main__":
