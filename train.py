@@ -12,15 +12,19 @@ Train Point2Pose (WACV 2026) on the toy MVPose3D data, or on real data converted
 
 The optimisation is the paper's (subsec:exp_imple, sec:supp_exp_detail): AdamW, weight decay 1e-4,
 batch 32, T = 4, N = 256, I = 20, and "30 epochs, halving the learning rate after 20 epochs", i.e.
-the rate is halved after two thirds of the steps. The cpu preset (point2pose.PRESETS) trains 9 epochs
+the rate is halved after two thirds of the steps. The cpu preset (PRESETS, in this file) trains 9 epochs
 at 3e-4 and adds the history augmentations and the heading frame; each flag overrides the preset.
---model movin trains the baseline MOVIN (point2pose.Movin) with point2pose.MOVIN_PRESETS instead: the
-paper's lr 1e-4 and no schedule (sec:supp_exp_detail), 120 epochs with --preset paper; with --preset cpu
-the epochs are chosen so that its run costs about the wall time of Point2Pose's default run (a MOVIN
-step is cheaper: one pass, no denoiser iterations), 15 epochs.
+The history augmentations are this file's training recipe (augment_history, own_error_history: not in
+the paper); the heading frame and its training jitter are the model's (point2pose.to_heading_frame).
+--model movin trains the baseline MOVIN (point2pose.Movin) with MOVIN_PRESETS instead: the paper's lr 1e-4
+and no schedule (sec:supp_exp_detail), 120 epochs with --preset paper; with --preset cpu the epochs are
+chosen so that its run costs about the wall time of Point2Pose's default run (a MOVIN step is cheaper: one
+pass, no denoiser iterations), 15 epochs.
 Validation (and best.pt) uses the "val" split, whose subjects are neither trained on nor tested.
-Every field of Point2PoseConfig is a flag; the resolved config is printed at start and stored in
-the checkpoint, which is a plain dict read back with torch.load(..., weights_only=True).
+Every field of Point2PoseConfig is a flag (its range and choices from the field's metadata); the resolved
+config is printed at start and stored in the checkpoint, which is a plain dict read back with
+torch.load(..., weights_only=True). Progress is one line redrawn on a terminal, a plain line at most every
+10 s in a file (data.Progress); log.jsonl gets a loss record every --log-every steps.
 """
 
 import argparse
@@ -32,6 +36,7 @@ import math
 import operator
 import os
 import signal
+import sys
 import time
 import types
 
@@ -40,33 +45,279 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 
 import data
-from point2pose import (FORMAT, POSITIVE, NONNEGATIVE, RUN_FILES, ArgumentParser, CheckpointError,
-                        add_machine_flags, build_model, config_parser, config_to_dict, explicit_fields, fmt_time,
-                        load_checkpoint, median, model_name, mpjpe, number, pose_errors, probe_dir, resolve_config,
-                        resolve_device, save_checkpoint, time_call, to_device)
+from data import NONNEGATIVE, POSITIVE, ArgumentParser, fmt_time, median, number, probe_dir, resolve_device, time_call
+from point2pose import (FORMAT, CheckpointError, Point2PoseConfig, build_model, config_to_dict, load_checkpoint,
+                        model_name, mpjpe, pose_errors, rot_z, rotate_pose, save_checkpoint, value_range)
+
+
+# =============================================================================
+# The training recipe: not in the paper
+# =============================================================================
+# Point2PoseConfig() is the paper's model as literally as the text allows. PRESETS["cpu"], train.py's default,
+# adds what makes a 15-minute run on a 2-core CPU learn the toy world and roll out stably; the README's
+# "Where the paper is ambiguous" gives each addition's measured effect.
+PRESETS = {
+    "paper": {},
+    "cpu": dict(lr=3e-4,                # 9 epochs at 1e-4 learn too little; higher rates drift more in rollouts
+                epochs=9,               # about 15 minutes on the toy set
+                rotation_residual=False,  # at the noisy levels R_noisy is mostly noise to cancel (Denoiser)
+                history_noise_p=0.1,    # so a rollout can start from noise (tab:cmp_lack_prior)
+                history_jitter=0.01,    # the small offsets a rollout's own predictions carry
+                history_turn_p=0.2,     # so a rollout that loses its heading reads it back from the cloud
+                train_i_closed=False,   # train on the levels the sampler visits
+                heading_frame=True, heading_jitter=0.3),   # one frame per window, its heading removed
+}
+
+# MOVIN's presets replace PRESETS when model == "movin" (train.py --model movin): the paper trains it at lr 1e-4
+# with no schedule (sec:supp_exp_detail, 120 epochs on LiDARHuman26M and LIPD); "cpu" gives it the epochs that
+# cost about the wall time of Point2Pose's cpu preset, none of the Point2Pose additions (it has no such parts).
+MOVIN_PRESETS = {
+    "paper": dict(model="movin", epochs=120),
+    "cpu": dict(model="movin", epochs=15),
+}
+
+
+def augment_history(cfg, history, generator=None):
+    """Training-time history corruption (not in the paper), the errors of an autoregressive run, of the world-frame
+    history (B, T-1, J, 9); returns a new tensor:
+    - with probability history_turn_p the whole history turns about z by an angle ~ U(-pi, pi), while the
+      clouds and the target do not: a rollout whose heading went wrong, which the model must read back
+      from the cloud (without it, `--init noise` rollouts can lock onto the body seen from behind);
+    - a constant offset of std u * history_jitter (u ~ U(0, 1)), one per window, every frame alike;
+    - with probability history_noise_p, N(0, I) instead, as `sample.py --init noise` starts
+      (tab:cmp_lack_prior). README ambiguity 14.
+    The draws are the whole batch's, from `generator` (under torchrun every process draws alike)."""
+    B, dev = history.shape[0], history.device
+    if cfg.history_turn_p > 0:
+        turn = (2 * torch.rand(B, generator=generator, device=dev) - 1) * math.pi
+        turn = turn * (torch.rand(B, generator=generator, device=dev) < cfg.history_turn_p)
+        history = rotate_pose(history, rot_z(turn))
+    u = torch.rand(B, 1, 1, 1, generator=generator, device=dev)
+    offset = torch.randn(B, 1, *history.shape[2:], generator=generator, device=dev)
+    history = history + cfg.history_jitter * u * offset
+    noise = torch.randn(history.shape, generator=generator, device=dev)
+    replace = torch.rand(B, 1, 1, 1, generator=generator, device=dev) < cfg.history_noise_p
+    return torch.where(replace, noise, history)
+
+
+@torch.no_grad()
+def own_error_history(model, points, history, target, generator=None):
+    """With probability history_self_p per window (not in the paper), the history (B, T-1, J, 9) is offset, every
+    frame alike, by u times the model's own error on the window, u ~ U(0, 2): X_hist + u (X_pred - X_gt), X_pred
+    a 4-level `sample` (of the weights as they are) of the chosen windows. In a rollout the history carries the
+    model's own earlier errors, which persist from frame to frame; jitter and noise are not shaped like them.
+    sample works in the world frame (it turns into the heading frame and back), so the error is the world
+    frame's. model: the unwrapped module (not the DDP wrapper); sample leaves its train mode as it is. The draws
+    are the whole batch's and every process samples every chosen window, so under torchrun the processes draw
+    alike and give the one-process histories. MOVIN, regression and ablation (e) models, and p = 0, draw nothing
+    and return history itself."""
+    cfg = model.cfg
+    p = cfg.history_self_p
+    if p == 0 or cfg.model == "movin" or cfg.no_pose_point or cfg.regression:
+        return history
+    B, dev = history.shape[0], history.device
+    u = 2 * torch.rand(B, generator=generator, device=dev)
+    sel = torch.rand(B, generator=generator, device=dev) < p
+    if not sel.any():
+        return history
+    x_pred = model.sample(points[sel], history[sel], generator=generator, steps=min(4, cfg.I))   # (b, J, 9)
+    history = history.clone()
+    history[sel] += u[sel].view(-1, 1, 1, 1) * (x_pred - target[sel])[:, None]
+    return history
+
+
+def training_history(model, points, history, target, generator):
+    """The history a training step feeds Point2Pose.loss: `augment_history`, then `own_error_history`, on the
+    whole batch (Point2Pose models only: MOVIN's history is the ground truth, as before)."""
+    if model.cfg.model != "point2pose":
+        return history
+    history = augment_history(model.cfg, history, generator)
+    return own_error_history(model, points, history, target, generator)
+
+
+# -----------------------------------------------------------------------------
+# flags: the config's (one per Point2PoseConfig field, from its metadata), the data's and the machine's
+
+RUN_FILES = ("last.pt", "best.pt", "log.jsonl")  # what makes a directory a run's (--resume / --overwrite)
+
+
+def _bool(s):
+    """argparse type= of a BOOL flag: true / false (also 1 / 0, yes / no, on / off)."""
+    if s.lower() in ("1", "true", "yes", "on"):
+        return True
+    if s.lower() in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true or false, got {s!r}")
+
+
+def _int_tuple(s):
+    """argparse type= of --parents: comma-separated integers."""
+    try:
+        return tuple(int(v) for v in s.split(",") if v.strip() != "")
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {s!r}") from None
+
+
+def _field_default(f):
+    """A dataclass field's default value (its factory's result for a mutable one)."""
+    return f.default_factory() if f.default is dataclasses.MISSING else f.default
+
+
+def add_config_flags(parser):
+    """One flag per field of Point2PoseConfig, generated from the dataclass and its metadata (help, range,
+    choices; no hand-kept list). Unset flags are absent from the parsed args (`explicit_fields`)."""
+    group = parser.add_argument_group("model and optimisation (Point2PoseConfig fields)")
+    for f in dataclasses.fields(Point2PoseConfig):
+        default, m = _field_default(f), f.metadata
+        allowed = value_range(f)
+        kw = dict(dest=f.name, default=argparse.SUPPRESS,
+                  help=f"{m.get('help', f.name)} (default: {default}{'; ' + allowed if allowed else ''})")
+        if isinstance(default, bool):  # --no-global sets True, --no-global=false sets False
+            kw.update(nargs="?", const=True, type=_bool, metavar="BOOL")
+        elif isinstance(default, tuple):
+            kw.update(type=_int_tuple, metavar="I,J,...")
+            kw["help"] += "; write --parents=-1,0,... since the list starts with '-'"
+        elif m.get("lo") is not None:
+            kw["type"] = number(m["lo"], m["hi"], integer=isinstance(default, int), open_lo=m["open_lo"])
+        else:
+            kw["type"] = type(default)
+        if m.get("choices"):
+            kw["choices"] = m["choices"]
+        group.add_argument("--" + f.name.replace("_", "-"), **kw)
+
+
+def add_machine_flags(p):
+    """--device and --threads, the same in every command line."""
+    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"), help="default: auto (cuda if available)")
+    p.add_argument("--threads", type=NONNEGATIVE, default=0,
+                   help="torch CPU threads (default 0: torch's default; 1 helps on a shared CPU)")
+
+
+def add_data_flags(p, training):
+    """--dataset, --data-size and --data-root; for training also --views and --gpc (sample.py reads those from
+    the checkpoint and overrides --gpc with its own BOOL flag)."""
+    if training:
+        p.add_argument("--dataset", default=None, help="toy or npz:TRAIN.npz,VAL.npz (data.NPZ_LAYOUT; default: toy)")
+    else:
+        p.add_argument("--dataset", default=None, help="toy or npz:[TRAIN.npz,]TEST.npz (default: the checkpoint's)")
+    p.add_argument("--data-size", default=None, choices=("tiny", "default", "full"),
+                   help="toy data size (default: " + ("default)" if training else "the checkpoint's)"))
+    p.add_argument("--data-root", default="data_cache", help="cache folder of the toy data (default: data_cache)")
+    if training:
+        p.add_argument("--views", type=number(1, 4), default=None,
+                       help="toy sensors fused per frame, 1 to 4 (default: 1, as in the paper)")
+        p.add_argument("--gpc", action="store_true", default=None,
+                       help="filter every cloud with GPC (sec:supp_gpc, data.gpc) before FPS, as the paper does for the "
+                            "noisy LiDARHuman26M; recorded in the checkpoint, so sample.py applies it too")
+
+
+def config_parser():
+    """The flags that decide what a run trains: --preset, the data flags and one flag per Point2PoseConfig field.
+    train.py's parser extends it; sample.py --table resolves each row's config and run directory with it."""
+    p = ArgumentParser(add_help=False)
+    p.add_argument("--preset", default="cpu", choices=sorted(PRESETS),
+                   help="cpu (default): the paper plus the additions listed in train.PRESETS, sized for a "
+                        "15-minute CPU run; paper: Point2PoseConfig() as the paper writes it. Flags override it")
+    add_data_flags(p, training=True)
+    add_config_flags(p)
+    return p
+
+
+def explicit_fields(args):
+    """The Point2PoseConfig fields given as flags (unset flags are absent from the parsed args)."""
+    return {f.name: getattr(args, f.name) for f in dataclasses.fields(Point2PoseConfig) if hasattr(args, f.name)}
+
+
+def resolve_config(args):
+    """The config a new run of these flags trains: the preset (MOVIN_PRESETS with --model movin), then the
+    flags given. ValueError for fields that do not fit together."""
+    explicit = explicit_fields(args)
+    presets = MOVIN_PRESETS if explicit.get("model") == "movin" else PRESETS
+    return Point2PoseConfig(**{**presets[args.preset], **explicit})
+
+
+def build_parser():
+    """config_parser's flags (preset, data, config fields), the machine's, and the run's own."""
+    p = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter, parents=[config_parser()])
+    add_machine_flags(p)
+    p.add_argument("--dry-run", action="store_true", help="print the resolved config and exit without loading data")
+    p.add_argument("--out", default="out", help="directory for last.pt, best.pt and log.jsonl (default: out)")
+    p.add_argument("--seed", type=NONNEGATIVE, default=None,
+                   help="seeds the weights, the data order and the noise (default: 0)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue OUT/last.pt exactly (its config, data and RNG states); flags given override its config")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the run in OUT (without it, an OUT holding last.pt, best.pt or log.jsonl is refused)")
+    p.add_argument("--eval-every", type=POSITIVE, default=200,
+                   help="steps between validation lines and checkpoints (default: 200)")
+    p.add_argument("--val-windows", type=POSITIVE, default=256, help="windows of the val split in each validation (default: 256)")
+    p.add_argument("--log-every", type=POSITIVE, default=20,
+                   help="steps between loss records in log.jsonl (default: 20; the progress line is timed, not counted)")
+    p.add_argument("--stop-after", type=POSITIVE, default=None,
+                   help="save last.pt and stop after this step, as Ctrl-C would (the schedule is unchanged, for --resume)")
+    p.add_argument("--bench", action="store_true", help="time training steps at the configured (paper's) setting and exit")
+    p.add_argument("--bench-steps", type=POSITIVE, default=10, help="timed steps of --bench (default: 10)")
+    p.add_argument("--peak-size", type=POSITIVE, default=2048,
+                   help="n of the n^3 matmul that measures --bench's peak (default: 2048)")
+    p.add_argument("--profile", type=POSITIVE, default=0, metavar="ROWS",
+                   help="with --bench: profile 3 steps (torch.profiler) and print the ROWS ops with the most self time")
+    return p
+
+
+def configure(parser, args):
+    """The run's config: OUT/last.pt's with --resume (flags given override it; the weights must still fit), else
+    the preset's with the flags over it. Returns cfg, run (preset, seed, data), ckpt (or None), model (or None)
+    and the flags given for config fields."""
+    explicit = explicit_fields(args)
+    ckpt, model = None, None
+    if args.resume:
+        try:
+            model, cfg, ckpt = load_checkpoint(os.path.join(args.out, "last.pt"))
+        except CheckpointError as e:
+            raise SystemExit(f"error: --resume: {e}")
+        if explicit:
+            try:
+                cfg = dataclasses.replace(cfg, **explicit)
+            except ValueError as e:
+                parser.error(str(e))
+            model = build_model(cfg)
+            try:
+                model.load_state_dict(ckpt["model"])
+            except RuntimeError as e:
+                raise SystemExit(f"error: --resume: the flags {sorted(explicit)} change the model's shape: "
+                                 f"{str(e).splitlines()[-1].strip()[:200]}")
+        run = dict(ckpt.get("run", {}))
+    else:
+        try:
+            cfg = resolve_config(args)
+        except ValueError as e:  # fields that do not fit together, e.g. --N 16 under the G = 32 patches
+            parser.error(str(e))
+        run = {"preset": args.preset}
+    for k, default in (("seed", 0), ("dataset", "toy"), ("data_size", "default"), ("views", 1), ("gpc", False)):
+        if getattr(args, k) is not None:
+            run[k] = getattr(args, k)
+        run.setdefault(k, default)
+    return cfg, run, ckpt, model, explicit
 
 
 # -----------------------------------------------------------------------------
 # data: in memory, batched by indexing with a seeded permutation (no DataLoader workers)
 
 
-def get_batch(ds, idx, device, k=0):
-    """Stack dataset items idx into (B, T, N, 3) points, (B, T-1, J, 9) history, (B, J, 9) target, on device
-    (to CUDA without waiting for the GPU: `to_device`). k > 0 (history_rollout_k) adds "prev", what
-    `Point2Pose.rollout_history` rolls out: the points (B, k, T, N, 3) of the k windows before each one, the
-    history of the first of them and whether the sequence has them (B,) (where not, the window's own, unused)."""
-    idx = [int(i) for i in idx]
-    items = [ds[i] for i in idx]
-    batch = {key: to_device(torch.stack([torch.as_tensor(it[key]) for it in items]).float(), device)
-             for key in ("points", "history", "target")}
-    if k:
-        valid = [ds.earlier_windows(i) >= k for i in idx]
-        before = [[ds[w] for w in range(i - k, i)] if v else [it] * k for i, v, it in zip(idx, valid, items)]  # (B, k)
-        points = torch.stack([torch.stack([torch.as_tensor(it["points"]) for it in its]) for its in before])
-        history = torch.stack([torch.as_tensor(its[0]["history"]) for its in before])
-        batch["prev"] = (to_device(points.float(), device), to_device(history.float(), device),
-                         to_device(torch.tensor(valid), device))
-    return batch
+def to_device(x, device):
+    """A host tensor x on device. To CUDA it goes through pinned memory with non_blocking, so the copy is
+    queued behind the GPU's work instead of waiting for it (a plain .to(cuda) from pageable memory waits)."""
+    if torch.device(device).type == "cuda":
+        return x.pin_memory().to(device, non_blocking=True)
+    return x.to(device)
+
+
+def get_batch(ds, idx, device):
+    """Stack dataset items idx into {"points": (B, T, N, 3), "history": (B, T-1, J, 9), "target": (B, J, 9)},
+    float32 on device (to CUDA without waiting for the GPU: `to_device`)."""
+    items = [ds[int(i)] for i in idx]
+    return {key: to_device(torch.stack([torch.as_tensor(it[key]) for it in items]).float(), device)
+            for key in ("points", "history", "target")}
 
 
 # -----------------------------------------------------------------------------
@@ -144,6 +395,8 @@ def profile_steps(one_step, steps, rows, device):
 
 
 def bench(cfg, device, steps, peak_size=2048, profile_rows=0):
+    """--bench: the median time of training steps as train_step takes them (the history recipe, the loss, AdamW)
+    on random batches, their FLOPs (FlopCounterMode) and the float32 matmul peak. Returns the numbers."""
     from torch.utils.flop_counter import FlopCounterMode
     B = cfg.batch_size
     print(f"bench: {model_name(cfg)}, B={B} T={cfg.T} N={cfg.N} J={cfg.J} I={cfg.I}, device {device}, "
@@ -154,21 +407,31 @@ def bench(cfg, device, steps, peak_size=2048, profile_rows=0):
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     points, history, target = random_batch(cfg, B, device, g)
 
+    def step_loss():
+        return model.loss(points, training_history(model, points, history, target, g), target, generator=g,
+                          check_finite=False)  # as train_step steps
+
     def one_step():
-        loss = model.loss(points, history, target, generator=g, check_finite=False)  # as train.py steps
+        loss = step_loss()
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
 
     with FlopCounterMode(display=False) as counter:  # forward + backward of one step
-        model.loss(points, history, target, generator=g).backward()
+        step_loss().backward()
     flops = counter.get_total_flops()
     if str(device).startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
-    times = time_call(one_step, device, min_time=0, min_runs=steps, warmup=2)
-    dt = median(times)
+    dt = median(time_call(one_step, device, min_time=0, min_runs=steps, warmup=2))
     mem = torch.cuda.max_memory_allocated() / 1e9 if str(device).startswith("cuda") else None
-    peak = matmul_peak(device, peak_size)
+    out = bench_report(B, dt, flops, matmul_peak(device, peak_size), peak_size, steps, mem)
+    if profile_rows:
+        out.update(profile_steps(one_step, 3, profile_rows, device))
+    return out
+
+
+def bench_report(B, dt, flops, peak, peak_size, steps, mem):
+    """--bench's lines and numbers: ms/step, samples/s, GFLOP/s against the peak, peak GPU memory (or None)."""
     achieved = flops / dt / 1e9
     print(f"bench: {dt * 1e3:.1f} ms/step (median of {steps}), {B / dt:.1f} samples/s, "
           f"{flops / 1e9:.3f} GFLOP/step (forward+backward, FlopCounterMode), {achieved:.2f} GFLOP/s achieved "
@@ -178,8 +441,6 @@ def bench(cfg, device, steps, peak_size=2048, profile_rows=0):
     if mem is not None:  # beside the paper's yardstick (sec:supp_computation)
         out["peak_gpu_gb"] = mem
         print(f"bench: peak GPU memory of the timed steps {mem:.2f} GB (torch.cuda.max_memory_allocated)")
-    if profile_rows:
-        out.update(profile_steps(one_step, 3, profile_rows, device))
     return out
 
 
@@ -242,69 +503,6 @@ def skeleton_from_data(cfg, datasets, fixed):
 # training
 
 
-def build_parser():
-    """config_parser's flags (preset, data, config fields), the machine's, and the run's own."""
-    p = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter, parents=[config_parser()])
-    add_machine_flags(p)
-    p.add_argument("--dry-run", action="store_true", help="print the resolved config and exit without loading data")
-    p.add_argument("--out", default="out", help="directory for last.pt, best.pt and log.jsonl (default: out)")
-    p.add_argument("--seed", type=number(NONNEGATIVE), default=None,
-                   help="seeds the weights, the data order and the noise (default: 0)")
-    p.add_argument("--resume", action="store_true",
-                   help="continue OUT/last.pt exactly (its config, data and RNG states); flags given override its config")
-    p.add_argument("--overwrite", action="store_true",
-                   help="replace the run in OUT (without it, an OUT holding last.pt, best.pt or log.jsonl is refused)")
-    p.add_argument("--eval-every", type=number(POSITIVE), default=200,
-                   help="steps between validation lines and checkpoints (default: 200)")
-    p.add_argument("--val-windows", type=number(POSITIVE), default=256, help="windows of the val split in each validation (default: 256)")
-    p.add_argument("--log-every", type=number(POSITIVE), default=20, help="steps between progress lines (default: 20)")
-    p.add_argument("--stop-after", type=number(POSITIVE), default=None,
-                   help="save last.pt and stop after this step, as Ctrl-C would (the schedule is unchanged, for --resume)")
-    p.add_argument("--bench", action="store_true", help="time training steps at the configured (paper's) setting and exit")
-    p.add_argument("--bench-steps", type=number(POSITIVE), default=10, help="timed steps of --bench (default: 10)")
-    p.add_argument("--peak-size", type=number(POSITIVE), default=2048,
-                   help="n of the n^3 matmul that measures --bench's peak (default: 2048)")
-    p.add_argument("--profile", type=number(POSITIVE), default=0, metavar="ROWS",
-                   help="with --bench: profile 3 steps (torch.profiler) and print the ROWS ops with the most self time")
-    return p
-
-
-def configure(parser, args):
-    """The run's config: OUT/last.pt's with --resume (flags given override it; the weights must still fit), else
-    the preset's with the flags over it. Returns cfg, run (preset, seed, data), ckpt (or None), model (or None)
-    and the flags given for config fields."""
-    explicit = explicit_fields(args)
-    ckpt, model = None, None
-    if args.resume:
-        try:
-            model, cfg, ckpt = load_checkpoint(os.path.join(args.out, "last.pt"))
-        except CheckpointError as e:
-            raise SystemExit(f"error: --resume: {e}")
-        if explicit:
-            try:
-                cfg = dataclasses.replace(cfg, **explicit)
-            except ValueError as e:
-                parser.error(str(e))
-            model = build_model(cfg)
-            try:
-                model.load_state_dict(ckpt["model"])
-            except RuntimeError as e:
-                raise SystemExit(f"error: --resume: the flags {sorted(explicit)} change the model's shape: "
-                                 f"{str(e).splitlines()[-1].strip()[:200]}")
-        run = dict(ckpt.get("run", {}))
-    else:
-        try:
-            cfg = resolve_config(args)
-        except ValueError as e:  # fields that do not fit together, e.g. --N 16 under the G = 32 patches
-            parser.error(str(e))
-        run = {"preset": args.preset}
-    for k, default in (("seed", 0), ("dataset", "toy"), ("data_size", "default"), ("views", 1), ("gpc", False)):
-        if getattr(args, k) is not None:
-            run[k] = getattr(args, k)
-        run.setdefault(k, default)
-    return cfg, run, ckpt, model, explicit
-
-
 def init_distributed(device, batch_size):
     """(rank, world, device) from torchrun's environment. WORLD_SIZE > 1 starts torch.distributed: gloo on the
     CPU, nccl on CUDA with LOCAL_RANK's GPU per process; batch_size is the global batch and must split evenly.
@@ -354,8 +552,8 @@ def load_data(s, explicit, ckpt):
 
 def setup(s, ckpt, model):
     """The schedule, the model (DDP-wrapped under torchrun), AdamW and the two random streams: torch's global one
-    (weights, dropout) and the generator `gen` of the loss's noise and level draws. Both are stored, so a resumed
-    run is exact; every process draws the same `gen` stream, the whole batch's noise (Point2Pose.loss's rows)."""
+    (weights, dropout) and the generator `gen` of the history recipe's and the loss's draws. Both are stored, so
+    a resumed run is exact; every process draws the same `gen` stream, the whole batch's (Point2Pose.loss's rows)."""
     cfg, s.B = s.cfg, s.cfg.batch_size
     s.steps_per_epoch = max(1, len(s.train_ds) // s.B)  # the last partial batch of an epoch is dropped
     s.total_steps = max(1, int(round(cfg.epochs * s.steps_per_epoch)))
@@ -393,7 +591,7 @@ def setup(s, ckpt, model):
 
 
 def open_log(s, resumed):
-    """log.jsonl: one line per progress / validation line; on resume, what came after the checkpoint is dropped.
+    """log.jsonl: one line per loss record / validation; on resume, what came after the checkpoint is dropped.
     A new run (--overwrite) removes the old run's checkpoints, so best.pt is never an older run's. Rank 0 only."""
     s.log_file = None
     if s.rank > 0:
@@ -414,6 +612,14 @@ def log(s, rec):
         s.log_file.flush()
     except OSError as e:
         raise SystemExit(f"error: could not write {s.log_path} ({e.strerror or e}); the checkpoints are kept")
+
+
+def say(s, line):
+    """A full line of its own: through the open progress line (which it does not break), else printed."""
+    if getattr(s, "progress", None) is not None:
+        s.progress.write(line)
+    else:
+        print(line, flush=True)
 
 
 def checkpoint(s, path):
@@ -442,14 +648,20 @@ def evaluate(s):
         better = val_mpjpe < s.metrics["best_val_mpjpe"]
         if better:
             s.metrics["best_val_mpjpe"], s.metrics["best_step"] = val_mpjpe, s.step
-        print(f"val step {s.step}: MPJPE {val_mpjpe:.1f} mm, angular error {val_ang:.2f} deg "
-              f"(repeat last {ref['repeat_last_mpjpe']:.1f} mm; gt history, {s.n_val} val windows, "
-              f"{time.time() - t_val:.1f}s){' *best' if better else ''}", flush=True)
+        say(s, f"val step {s.step}: MPJPE {val_mpjpe:.1f} mm, angular error {val_ang:.2f} deg "
+               f"(repeat last {ref['repeat_last_mpjpe']:.1f} mm; gt history, {s.n_val} val windows, "
+               f"{time.time() - t_val:.1f}s){' *best' if better else ''}")
         log(s, {"step": s.step, "val_mpjpe": val_mpjpe, "val_angular": val_ang})
         checkpoint(s, s.last_path)
         if better:
             checkpoint(s, s.best_path)
     barrier(s)
+
+
+def non_finite(s, what):
+    """Stop the run before anything more is written: one error line naming the last good checkpoint."""
+    kept = f"the last good checkpoint is {s.last_path}" if os.path.exists(s.last_path) else "no checkpoint was written yet"
+    raise SystemExit(f"error: non-finite {what} at step {s.step}; stopping, {kept}")
 
 
 def read_loss(s, loss, interrupted):
@@ -462,25 +674,28 @@ def read_loss(s, loss, interrupted):
         dist.all_reduce(x)  # sums: of the K row means, and of the K flags
         value, stop = x[0].item() / s.world, x[1].item() > 0
     if not math.isfinite(value):
-        kept = f"the last good checkpoint is {s.last_path}" if os.path.exists(s.last_path) else "no checkpoint was written yet"
-        raise SystemExit(f"error: non-finite loss ({value}) at step {s.step}; stopping, {kept}")
+        non_finite(s, f"loss ({value})")
     return value, stop
 
 
 def train_step(s, perm):
-    """One AdamW step on the batch at s.step of the epoch's order perm; returns the loss (a tensor, not read)."""
+    """One AdamW step on the batch at s.step of the epoch's order perm: the history recipe (`training_history`,
+    on the whole batch, with the unwrapped model), then the loss; returns the loss (a tensor, not read)."""
     pos = s.step % s.steps_per_epoch
-    k = s.cfg.history_rollout_k if s.cfg.model == "point2pose" else 0
-    batch = get_batch(s.train_ds, perm[pos * s.B:(pos + 1) * s.B], s.device, k)
+    batch = get_batch(s.train_ds, perm[pos * s.B:(pos + 1) * s.B], s.device)
     s.lr = s.cfg.lr * (0.5 if s.step >= s.decay_step else 1.0)
     for group in s.optimizer.param_groups:
         group["lr"] = s.lr
-    inputs = batch["points"], batch["history"], batch["target"]
-    extra = {"prev": batch["prev"]} if "prev" in batch else {}
+    points, target = batch["points"], batch["target"]
+    try:
+        history = training_history(s.model, points, batch["history"], target, s.gen)
+    except ValueError:  # a non-finite sample of own_error_history: the weights have diverged
+        s.step += 1
+        non_finite(s, "prediction of the model (history_self_p)")
     if s.ddp is None:  # the data was checked for NaN / inf when it loaded
-        loss = s.model.loss(*inputs, generator=s.gen, check_finite=False, **extra)
+        loss = s.model.loss(points, history, target, generator=s.gen, check_finite=False)
     else:
-        loss = s.ddp(*inputs, generator=s.gen, rows=s.rows, check_finite=False, **extra)
+        loss = s.ddp(points, history, target, generator=s.gen, rows=s.rows, check_finite=False)
     s.optimizer.zero_grad(set_to_none=True)
     loss.backward()
     s.optimizer.step()
@@ -488,56 +703,77 @@ def train_step(s, perm):
     return loss
 
 
-def train_loop(s):
-    """Steps to total_steps, a progress line every --log-every steps, `evaluate` every --eval-every. Ctrl-C
-    finishes the step in flight, saves last.pt and exits; a second Ctrl-C quits at once (under torchrun, which
-    passes Ctrl-C on to each process, repeats are ignored: torchrun kills its processes 30 s later)."""
-    interrupted, args = [], s.args
-
+def sigint_handler(s, interrupted):
+    """Ctrl-C: finish the step in flight, then save last.pt and exit (`after_step`); a second Ctrl-C quits at
+    once (under torchrun, which passes Ctrl-C on to each process, repeats are ignored: torchrun kills its
+    processes 30 s later)."""
     def on_sigint(signum, frame):
         if interrupted and s.world == 1:
             raise KeyboardInterrupt
         if not interrupted:
-            print("\ninterrupt: saving last.pt after this step (Ctrl-C again to quit without saving)", flush=True)
+            say(s, "interrupt: saving last.pt after this step (Ctrl-C again to quit without saving)")
         interrupted.append(True)
+    return on_sigint
 
-    previous_handler = signal.signal(signal.SIGINT, on_sigint)
-    perm, start_step, t_start, t_log, step_log = None, s.step, time.time(), time.time(), s.step
+
+def step_info(s):
+    """The progress line's own part: epoch, the last loss read, the rate and samples/s of this process's run."""
+    loss = s.metrics.get("loss")
+    rate = (s.step - s.start_step) * s.B / max(time.time() - s.t_start, 1e-9)
+    return (f"epoch {s.step / s.steps_per_epoch:.2f}/{s.cfg.epochs}, loss "
+            f"{'?' if loss is None else f'{loss:.6f}'}, lr {s.lr:.2g}, {rate:.1f} samples/s")
+
+
+def after_step(s, loss, interrupted):
+    """The progress line, a log.jsonl record every --log-every steps, `evaluate` every --eval-every; True (after
+    saving last.pt) when the run stops here: --stop-after or a Ctrl-C."""
+    step, stop, args = s.step, False, s.args
+    end = step == s.total_steps
+    logs, evals = step % args.log_every == 0 or end, step % args.eval_every == 0 or end
+    # reading a CUDA loss waits for the GPU: there it is read only where it is logged or saved (and a Ctrl-C is
+    # acted on there); on the CPU it is read every step, as the non-finite check wants
+    if s.device == "cpu" or logs or evals or step == args.stop_after:
+        s.metrics["loss"], stop = read_loss(s, loss, interrupted)
+    s.progress.update(1, info=step_info(s))
+    if logs:
+        log(s, {"step": step, "epoch": step / s.steps_per_epoch, "loss": s.metrics["loss"], "lr": s.lr})
+    if evals:
+        evaluate(s)
+    if stop or step == args.stop_after:
+        checkpoint(s, s.last_path)
+        barrier(s)
+        return True
+    return False
+
+
+def train_loop(s):
+    """Steps from s.step to total_steps under a data.Progress line (to stdout, so that only rank 0 shows it),
+    each `train_step` then `after_step`; Ctrl-C is `sigint_handler`'s. A resumed run takes the same batches
+    (the epoch's order is seeded by seed and epoch). Returns the metrics."""
+    interrupted, perm = [], None
+    previous_handler = signal.signal(signal.SIGINT, sigint_handler(s, interrupted))
+    s.start_step, s.t_start, s.lr = s.step, time.time(), s.cfg.lr
+    desc = "train" if s.step == 0 else f"train from step {s.step}"
+    s.progress = data.Progress(s.total_steps - s.step, desc, unit="steps", stream=sys.stdout)
+    stopped = False
     s.model.train()
     try:
-        while s.step < s.total_steps:
+        while s.step < s.total_steps and not stopped:
             epoch, pos = divmod(s.step, s.steps_per_epoch)
             if perm is None or pos == 0:  # the epoch's order depends on (seed, epoch) only
                 g_epoch = torch.Generator().manual_seed(s.run["seed"] * 1_000_003 + epoch)
                 perm = torch.randperm(len(s.train_ds), generator=g_epoch)
-            loss = train_step(s, perm)
-            step, stop, end = s.step, False, s.step == s.total_steps
-            logs, evals = step % args.log_every == 0 or end, step % args.eval_every == 0 or end
-            # reading a CUDA loss waits for the GPU: there it is read only where it is logged or saved (and a
-            # Ctrl-C is acted on there); on the CPU it is read every step, as the non-finite check wants
-            if s.device == "cpu" or logs or evals or step == args.stop_after:
-                s.metrics["loss"], stop = read_loss(s, loss, interrupted)
-            if logs:
-                now = time.time()
-                rate = (step - step_log) * s.B / max(now - t_log, 1e-9)
-                eta = (s.total_steps - step) * (now - t_start) / (step - start_step)
-                print(f"step {step}/{s.total_steps} | epoch {step / s.steps_per_epoch:.2f}/{s.cfg.epochs} | loss "
-                      f"{s.metrics['loss']:.6f} | lr {s.lr:.2g} | {rate:.1f} samples/s | ETA {fmt_time(eta)}", flush=True)
-                log(s, {"step": step, "epoch": step / s.steps_per_epoch, "loss": s.metrics["loss"], "lr": s.lr})
-                t_log, step_log = now, step
-            if evals:
-                evaluate(s)
-            if stop or step == args.stop_after:
-                checkpoint(s, s.last_path)
-                barrier(s)
-                print(f"stopped at step {step}/{s.total_steps}; saved {s.last_path} (continue with --resume --out {args.out})")
-                break
-        else:
-            print(f"done: {s.step} steps in {fmt_time(time.time() - t_start)}; best val MPJPE "
-                  f"{s.metrics['best_val_mpjpe']:.1f} mm at step {s.metrics.get('best_step')}; {s.best_path}")
-            log(s, {"step": s.step, "done": True})  # a finished run: sample.py --table --train does not resume it
+            stopped = after_step(s, train_step(s, perm), interrupted)
     finally:
         signal.signal(signal.SIGINT, previous_handler)
+        s.progress.close(info=step_info(s))
+        s.progress = None
+    if stopped:
+        print(f"stopped at step {s.step}/{s.total_steps}; saved {s.last_path} (continue with --resume --out {s.args.out})")
+    else:
+        print(f"done: {s.step} steps in {fmt_time(time.time() - s.t_start)}; best val MPJPE "
+              f"{s.metrics['best_val_mpjpe']:.1f} mm at step {s.metrics.get('best_step')}; {s.best_path}")
+        log(s, {"step": s.step, "done": True})  # a finished run: sample.py --table --train does not resume it
     return s.metrics
 
 
