@@ -1,12 +1,9 @@
 """Point2Pose (WACV 2026, arXiv 2512.10321): a generative model of 3D human pose from point clouds and pose history.
 
-Read beside the paper; every paper object is cited by its LaTeX label. The file follows the paper's order: config,
-geometry, the spatio-temporal point cloud encoder, the pose history encoder, the factorized denoisers, DM and OT-CFM,
-the losses and metrics, and Point2Pose. After it comes "Not in the paper": the heading frame, the baseline MOVIN,
-checkpoints and the streaming tracker.
-Dimension letters, as the paper uses them:
-  B batch, T frames, N points per frame, G patches, M points per patch, J joints, I sampling iterations,
-  C channels. A pose X (J, 9) is [root-relative joint coordinates J (J, 3); 6D joint rotations R (J, 6)].
+Read beside the paper; every paper object is cited by its LaTeX label. The file follows the paper's order, then "Not
+in the paper": the heading frame, the baseline MOVIN, checkpoints and the streaming tracker. Dimension letters, as
+the paper uses them: B batch, T frames, N points per frame, G patches, M points per patch, J joints, I sampling
+iterations, C channels. A pose X (J, 9) is [root-relative joint coordinates J (J, 3); 6D joint rotations R (J, 6)].
 Time conventions (fixed once, as the paper writes them):
   DM     i = I is pure noise, i = 0 is the pose (abar_0 := 1, so the last DDIM step returns x0_pred);
   OT-CFM i = 0 is noise, i = I is the pose (t = i / I).
@@ -30,8 +27,7 @@ SMPL_PARENTS = (-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17
 def _f(default, help, lo=None, hi=None, open_lo=False, choices=None):
     """A config field: its help text (paper symbol and meaning) and its allowed values, which __post_init__ checks
     and train.py's flags parse with. lo, hi: inclusive bounds (lo exclusive with open_lo); choices: the strings."""
-    meta = {"help": help, "lo": lo, "hi": hi, "open_lo": open_lo, "choices": choices}
-    return field(default=default, metadata=meta)
+    return field(default=default, metadata={"help": help, "lo": lo, "hi": hi, "open_lo": open_lo, "choices": choices})
 
 
 @dataclass
@@ -100,10 +96,9 @@ class Point2PoseConfig:
 
     def __post_init__(self):
         """One ValueError naming the first bad field (its metadata's range or choices), then how fields fit together."""
-        for f in fields(self):
-            error = field_error(f, getattr(self, f.name))
-            if error:
-                raise ValueError(error)
+        error = next(filter(None, (field_error(f, getattr(self, f.name)) for f in fields(self))), None)
+        if error:
+            raise ValueError(error)
         self.parents = tuple(int(p) for p in self.parents)
         if len(self.parents) != self.J:
             raise ValueError(f"parents has {len(self.parents)} entries but J={self.J}")
@@ -136,8 +131,7 @@ def field_error(f, x):
     if m.get("lo") is None:
         return None
     integer = isinstance(f.default, int)
-    kind = numbers.Integral if integer else numbers.Real
-    ok = isinstance(x, kind) and not isinstance(x, bool) and math.isfinite(x)
+    ok = isinstance(x, numbers.Integral if integer else numbers.Real) and not isinstance(x, bool) and math.isfinite(x)
     ok = ok and (x > m["lo"] or (x == m["lo"] and not m["open_lo"])) and (m["hi"] is None or x <= m["hi"])
     return None if ok else f"{f.name} must be {'an integer' if integer else 'a finite number'} {value_range(f)}, got {x!r}"
 
@@ -154,10 +148,7 @@ def _check_cloud(points, name="points"):
 
 def farthest_point_sample(points, n):
     """Farthest point sampling (FPS, Eldar et al. 1997), as Point-BERT uses it in subsec:method_pc_enc.
-
-    Input: points (B, N, 3), n <= N. Return: LongTensor (B, n) of indices. Starts at index 0; each next
-    index is the point farthest from those already chosen, the first such index on ties.
-    """
+    points (B, N, 3), n <= N -> LongTensor (B, n): index 0, then each time the point farthest from those chosen."""
     _check_cloud(points)
     B, N, _ = points.shape
     if n > N:
@@ -168,8 +159,7 @@ def farthest_point_sample(points, n):
     rows = np.arange(B) if xp is np else torch.arange(B, device=p.device)
     dist, idx = p[0] * 0 + float("inf"), [rows * 0]                       # (B, N); index 0 first
     for _ in range(1, n):
-        d = ((p - p[:, rows, idx[-1]][:, :, None]) ** 2).sum(0)           # (B, N) to the last centre
-        dist = xp.minimum(dist, d)
+        dist = xp.minimum(dist, ((p - p[:, rows, idx[-1]][:, :, None]) ** 2).sum(0))   # (B, N) to the nearest centre
         idx.append(dist.argmax(-1))                                       # first maximal index on ties
     return torch.as_tensor(xp.stack(idx, 1), device=points.device)
 
@@ -181,10 +171,7 @@ def square_distance(a, b):
 
 def knn(query, points, k):
     """k nearest neighbours (Point-BERT patches, subsec:method_pc_enc).
-
-    Input: query (B, G, 3), points (B, N, 3), k <= N. Return: LongTensor (B, G, k), nearest first (among
-    equidistant points, e.g. duplicates, which one comes first is not specified).
-    """
+    query (B, G, 3), points (B, N, 3), k <= N -> LongTensor (B, G, k), nearest first (ties in unspecified order)."""
     _check_cloud(query, "query")
     _check_cloud(points)
     if k > points.shape[1]:
@@ -194,9 +181,7 @@ def knn(query, points, k):
 
 def ball_query(centres, points, radius, nsample):
     """PointNet++ ball query (Qi et al. 2017b): the first `nsample` points (in index order) within `radius`
-    of each centre, padded by repeating the first one found. centres (B, G, 3), points (B, N, 3) ->
-    LongTensor (B, G, nsample). Centres must be points of the cloud, so each ball holds at least one point.
-    """
+    of each centre (B, G, 3), itself a point of points (B, N, 3), padded with the first found -> (B, G, nsample)."""
     N = points.shape[1]
     inside = square_distance(centres, points) <= radius * radius           # (B, G, N)
     first = torch.where(inside, torch.arange(N, device=points.device), N)  # index if inside, else N
@@ -208,32 +193,24 @@ def ball_query(centres, points, radius, nsample):
 
 def gather_points(points, idx):
     """points (B, N, C), idx (B, ...) -> (B, ..., C)."""
-    B, C = points.shape[0], points.shape[-1]
-    flat = idx.reshape(B, -1)
-    return torch.gather(points, 1, flat[..., None].expand(-1, -1, C)).view(*idx.shape, C)
+    C = points.shape[-1]
+    return torch.gather(points, 1, idx.reshape(len(points), -1, 1).expand(-1, -1, C)).view(*idx.shape, C)
 
 
 def group_patches(points, G, M):
     """Point-BERT patches (subsec:method_pc_enc): G centres by FPS and, for each, the centre and its M-1
-    nearest neighbours, expressed relative to the centre.
-
-    Input: points (B, N, 3). Return: patches (B, G, M, 3), centres (B, G, 3), centre indices (B, G).
-    """
+    nearest neighbours, minus the centre: (B, N, 3) -> patches (B, G, M, 3), centres (B, G, 3), indices (B, G)."""
     centre_idx = farthest_point_sample(points, G)                          # (B, G)
     centres = gather_points(points, centre_idx)                            # (B, G, 3)
-    patches = gather_points(points, knn(centres, points, M))               # (B, G, M, 3)
-    return patches - centres[:, :, None, :], centres, centre_idx
+    return gather_points(points, knn(centres, points, M)) - centres[:, :, None, :], centres, centre_idx
 
 
 def rotation_6d_to_matrix(x):
     """6D -> rotation matrix (Zhou et al. 2019, used in subsec:method_preliminaries): the 6D vector holds
-    the first two columns of R; Gram-Schmidt makes them orthonormal, the cross product gives the third.
-    (..., 6) -> (..., 3, 3), always orthonormal with det +1."""
-    a1, a2 = x[..., :3], x[..., 3:]
-    b1 = F.normalize(a1, dim=-1)
+    the first two columns of R, made orthonormal (Gram-Schmidt), the third their cross: (..., 6) -> (..., 3, 3)."""
+    a2, b1 = x[..., 3:], F.normalize(x[..., :3], dim=-1)
     b2 = F.normalize(a2 - (b1 * a2).sum(-1, keepdim=True) * b1, dim=-1)
-    b3 = torch.cross(b1, b2, dim=-1)
-    return torch.stack([b1, b2, b3], dim=-1)
+    return torch.stack([b1, b2, torch.cross(b1, b2, dim=-1)], dim=-1)
 
 
 def matrix_to_rotation_6d(R):
@@ -248,41 +225,33 @@ def mlp(*widths, last_act=False):
     """Linear layers with ReLU between them (and after the last one if last_act)."""
     layers = []
     for k, (a, b) in enumerate(zip(widths[:-1], widths[1:])):
-        layers.append(nn.Linear(a, b))
-        if k < len(widths) - 2 or last_act:
-            layers.append(nn.ReLU(inplace=True))
+        layers += [nn.Linear(a, b)] + ([nn.ReLU(inplace=True)] if k < len(widths) - 2 or last_act else [])
     return nn.Sequential(*layers)
 
 
 def maxpool(x, dim):
-    """Max over one dim (PointNet's symmetric function). max(dim) back-propagates to one index per output;
-    amax's backward spreads over ties and costs about 10x more on the CPU, but without a gradient amax finds
-    the same values in a fraction of max(dim)'s time (it finds no indices)."""
+    """Max over one dim (PointNet's symmetric function). max(dim) back-propagates to one index per output (amax's
+    backward spreads over ties, ~10x slower on the CPU); without a gradient amax finds the same values faster."""
     return x.max(dim)[0] if x.requires_grad else x.amax(dim)
 
 
 class AttnBlock(nn.Module):
     """eq:attention as a pre-norm transformer block: Attn(f^Q(x), f^K(c), f^K(c)) + x, then an MLP + x.
-
-    The paper uses the same projection f^K for keys and values (eq:spatio_temporal_attn, eq:coordinate_attn),
-    so V = K here. Without a context (MHSA) c is LN(x); with one (the denoisers' MHCA) c is the context.
-    """
+    The paper's f^K gives keys and values (eq:spatio_temporal_attn, eq:coordinate_attn): V = K; c: LN(x) or context."""
 
     def __init__(self, d, n_head, d_ctx=None):
         super().__init__()
         self.n_head = n_head
         self.ln_q, self.ln_c, self.ln_2 = nn.LayerNorm(d), nn.LayerNorm(d_ctx or d), nn.LayerNorm(d)
-        self.f_q, self.f_k = nn.Linear(d, d), nn.Linear(d_ctx or d, d)
-        self.proj = nn.Linear(d, d)
+        self.f_q, self.f_k, self.proj = nn.Linear(d, d), nn.Linear(d_ctx or d, d), nn.Linear(d, d)
         self.mlp = mlp(d, 2 * d, d)
 
     def forward(self, x, ctx=None):                                       # x (B, L, d), ctx (B, S, d_ctx)
         B, L, d = x.shape
         h = self.ln_q(x)
         q = self.f_q(h).view(B, L, self.n_head, -1).transpose(1, 2)        # (B, heads, L, d/heads)
-        k = self.f_k(self.ln_c(h if ctx is None else ctx))                 # K = V (B, S, d)
-        k = k.view(B, -1, self.n_head, d // self.n_head).transpose(1, 2)   # (B, heads, S, d/heads)
-        a = F.scaled_dot_product_attention(q, k, k)                        # Softmax(QK^T / sqrt(d_k)) V
+        k = self.f_k(self.ln_c(h if ctx is None else ctx)).view(B, -1, self.n_head, d // self.n_head).transpose(1, 2)
+        a = F.scaled_dot_product_attention(q, k, k)                        # K = V: Softmax(QK^T / sqrt(d_k)) V
         x = x + self.proj(a.transpose(1, 2).reshape(B, L, d))
         return x + self.mlp(self.ln_2(x))
 
@@ -292,15 +261,9 @@ class AttnBlock(nn.Module):
 
 class PointEncoder(nn.Module):
     """P (B, T, N, 3) -> F_p^st (B, k_p).
-
-    F_local: mini-PointNet on each Point-BERT patch. F_global: PointNet++ single-scale grouping (one set
-    abstraction with a ball query around the patch centres, then a global set abstraction). eq:pc_feature
-    concatenates them, eq:spatio_temporal_attn applies temporal MHSA over the T frames of each patch, then
-    spatial MHSA over the G patches of each frame (ViViT's factorized encoder). Positional encodings: a
-    learned per-frame vector (aligned so the last frame is always the current one, which lets T1 < T run)
-    and an MLP of the patch centre. The paper leaves the pooling of the T x G tokens into the single vector
-    F_p^st open; we max-pool over all tokens (PointNet's symmetric function) and project to k_p.
-    """
+    eq:pc_feature: [F_local (mini-PointNet per Point-BERT patch); F_global (PointNet++ SSG)]; eq:spatio_temporal_attn:
+    temporal MHSA over T per patch, then spatial over G per frame, with learned per-frame positions (the last last, so
+    T1 < T runs) and an MLP of the centre. The paper leaves pooling the T x G tokens into F_p^st open: we max-pool."""
 
     def __init__(self, cfg):
         super().__init__()
@@ -308,56 +271,43 @@ class PointEncoder(nn.Module):
         self.local1 = mlp(3, 32, 64, last_act=True)                       # mini-PointNet, per point
         self.local2 = mlp(128, 64)                                        # per point, [h; max over the patch]
         self.local3 = nn.Linear(64, cfg.k1)                               # after the max: per patch
-        self.sa1 = mlp(6, 32, 64)                                         # PointNet++ SA: [xyz - centre; xyz]
-        self.sa2 = mlp(64 + 3, 128, cfg.k2)                               # global SA over the SA1 centres
-        k3 = (0 if cfg.no_local else cfg.k1) + (0 if cfg.no_global else cfg.k2)
-        self.proj = nn.Linear(k3, cfg.d_model)
-        self.pos_t = nn.Parameter(torch.zeros(cfg.T, cfg.d_model))
-        self.pos_s = mlp(3, cfg.d_model, cfg.d_model)
-        self.temporal = AttnBlock(cfg.d_model, cfg.n_head)
-        self.spatial = AttnBlock(cfg.d_model, cfg.n_head)
+        self.sa1, self.sa2 = mlp(6, 32, 64), mlp(64 + 3, 128, cfg.k2)     # SA of [xyz - centre; xyz]; global SA
+        self.proj = nn.Linear((0 if cfg.no_local else cfg.k1) + (0 if cfg.no_global else cfg.k2), cfg.d_model)   # k3
+        self.pos_t, self.pos_s = nn.Parameter(torch.zeros(cfg.T, cfg.d_model)), mlp(3, cfg.d_model, cfg.d_model)
+        self.temporal, self.spatial = AttnBlock(cfg.d_model, cfg.n_head), AttnBlock(cfg.d_model, cfg.n_head)
         self.head = nn.Sequential(nn.LayerNorm(cfg.d_model), nn.Linear(cfg.d_model, cfg.k_p))
 
     def features(self, points):
         """eq:pc_feature per frame: F_p = [F_local; Duplicate(F_global, G)] (B, G, k3), and the patch centres
         (B, G, 3). points (B, N, 3); coordinates are divided by sa_radius, so the MLPs see numbers near 1."""
-        cfg, r = self.cfg, self.cfg.sa_radius
+        cfg, r, feats = self.cfg, self.cfg.sa_radius, []
         patches, centres, _ = group_patches(points, min(cfg.G, points.shape[1]), cfg.M)   # (B, G, M, 3), (B, G, 3)
-        feats = []
         if not cfg.no_local:
             h = self.local1(patches / r)                                  # (B, G, M, 64)
-            # local2([h; max_M h]) with its weight split, W [h; m] = W_h h + W_m m: the (B, G, M, 128)
-            # concatenation is never built. ReLU is monotone, so ReLU after the max gives the same numbers
-            # and gradients on M times fewer values (here and in SA1 below)
+            # local2([h; max_M h]) as W_h h + W_m m, never building the (B, G, M, 128) concatenation. ReLU is monotone,
+            # so ReLU after the max gives the same numbers and gradients on M times fewer values (here and in SA1)
             W, b, c = self.local2[0].weight, self.local2[0].bias, h.shape[-1]
             h = F.linear(h, W[:, :c]) + F.linear(maxpool(h, 2), W[:, c:], b)[:, :, None]   # (B, G, M, 64)
             feats.append(self.local3(F.relu(maxpool(h, 2))))              # F_local (B, G, k1)
         if not cfg.no_global:
             ball = gather_points(points, ball_query(centres, points, r, cfg.sa_nsample))   # (B, G, nsample, 3)
             h = self.sa1(torch.cat([(ball - centres[:, :, None]) / r, ball], -1))          # (B, G, nsample, 64)
-            h = torch.cat([F.relu(maxpool(h, 2)), centres], -1)           # (B, G, 67)
-            f_global = maxpool(self.sa2(h), 1)                            # F_global (B, k2)
+            f_global = maxpool(self.sa2(torch.cat([F.relu(maxpool(h, 2)), centres], -1)), 1)   # F_global (B, k2)
             feats.append(f_global[:, None].expand(-1, centres.shape[1], -1))   # Duplicate(F_global, G)
         return torch.cat(feats, -1), centres
 
     def forward(self, points):
         """eq:spatio_temporal_attn: F_p^t = f^t(F_p) over T per patch, F_p^st = f^s(F_p^t) over G per frame."""
-        cfg = self.cfg
-        B, T, N, _ = points.shape
+        cfg, (B, T, N, _) = self.cfg, points.shape
         f_p, centres = self.features(points.reshape(B * T, N, 3))          # (BT, G, k3), (BT, G, 3)
         G = f_p.shape[1]
-        x = self.proj(f_p) + self.pos_s(centres)                           # (BT, G, d)
-        x = x.view(B, T, G, -1) + self.pos_t[cfg.T - T:, None]              # (B, T, G, d)
+        x = (self.proj(f_p) + self.pos_s(centres)).view(B, T, G, -1) + self.pos_t[cfg.T - T:, None]   # (B, T, G, d)
         if cfg.no_temporal_attn:                                          # ablation (c)
             x = x.mean(1, keepdim=True)                                   # (B, 1, G, d)
-        else:
-            x = self.temporal(x.transpose(1, 2).reshape(B * G, T, -1))    # attention over T, per patch
-            x = x.view(B, G, T, -1).transpose(1, 2)                       # F_p^t (B, T, G, d)
-        T_ = x.shape[1]
-        if cfg.no_spatial_attn:                                           # ablation (d)
-            x = x.mean(2, keepdim=True)
-        else:
-            x = self.spatial(x.reshape(B * T_, G, -1)).view(B, T_, G, -1)  # attention over G, per frame
+        else:                                                             # attention over T, per patch: F_p^t
+            x = self.temporal(x.transpose(1, 2).reshape(B * G, T, -1)).view(B, G, T, -1).transpose(1, 2)
+        # ablation (d), or attention over G, per frame
+        x = x.mean(2, keepdim=True) if cfg.no_spatial_attn else self.spatial(x.flatten(0, 1)).view(x.shape)
         return self.head(maxpool(x.flatten(1, 2), 1))                     # F_p^st (B, k_p)
 
 
@@ -366,11 +316,8 @@ class PointEncoder(nn.Module):
 
 def spatial_partition(parents):
     """ST-GCN's spatial partition strategy (Yan et al. 2018) on a kinematic tree: for each joint, subset 0
-    is the joint itself (root), 1 its neighbour nearer the body centre (centripetal: the parent), 2 its
-    neighbours farther from it (centrifugal: the children). The centre is the root joint, distances are
-    hops. Each subset is normalised as D^-1/2 A_k D^-1/2 with D the degree of the whole graph with self
-    loops. Returns (3, J, J) with A[k, i, j] the weight of joint j in joint i's subset k.
-    """
+    is the joint itself, 1 its parent (centripetal), 2 its children (centrifugal), each as D^-1/2 A_k D^-1/2 (D: degree
+    with self loops). -> (3, J, J), A[k, i, j] the weight of joint j in joint i's subset k."""
     J = len(parents)
     A = np.zeros((3, J, J))
     A[0] = np.eye(J)
@@ -383,24 +330,19 @@ def spatial_partition(parents):
 
 
 class STGCNBlock(nn.Module):
-    """One ST-GCN unit, channels last: spatial graph conv sum_k (A_k * M_k) X W_k with a learned edge
-    importance M, then a temporal conv (kernel 3 over frames), a residual and ReLU."""
+    """One ST-GCN unit, channels last: sum_k (A_k * M_k) X W_k (M: learned edge importance), kernel-3 temporal conv."""
 
     def __init__(self, A, c_in, c_out):
         super().__init__()
         self.register_buffer("A", A)
         self.importance = nn.Parameter(torch.ones_like(A))
-        self.w = nn.Linear(c_in, 3 * c_out)
-        self.tcn = nn.Linear(3 * c_out, c_out)
+        self.w, self.tcn = nn.Linear(c_in, 3 * c_out), nn.Linear(3 * c_out, c_out)
         self.res = nn.Identity() if c_in == c_out else nn.Linear(c_in, c_out)
 
     def forward(self, x):                                                 # x (B, T, J, C_in)
-        B, T, J, _ = x.shape
-        h = self.w(x).view(B, T, J, 3, -1)                                # X W_k (B, T, J, 3, C)
-        h = F.relu(torch.einsum("kij,btjkc->btic", self.A * self.importance, h))   # sum_k (A_k * M_k) X W_k
+        h = F.relu(torch.einsum("kij,btjkc->btic", self.A * self.importance, self.w(x).unflatten(-1, (3, -1))))
         p = F.pad(h, (0, 0, 0, 0, 1, 1))                                  # zero frames at both ends
-        h = self.tcn(torch.cat([p[:, :-2], p[:, 1:-1], p[:, 2:]], -1))    # temporal conv, kernel 3
-        return F.relu(h + self.res(x))
+        return F.relu(self.tcn(torch.cat([p[:, :-2], p[:, 1:-1], p[:, 2:]], -1)) + self.res(x))   # temporal conv, k 3
 
 
 class PoseHistoryEncoder(nn.Module):
@@ -408,16 +350,14 @@ class PoseHistoryEncoder(nn.Module):
 
     def __init__(self, cfg):
         super().__init__()
-        A = spatial_partition(cfg.parents)
-        w = cfg.gcn_width
+        A, w = spatial_partition(cfg.parents), cfg.gcn_width
         self.blocks = nn.ModuleList(STGCNBlock(A, 9 if b == 0 else w, w) for b in range(cfg.gcn_blocks))
         self.mlp = mlp(w, w, cfg.k_x)
 
     def forward(self, history):
-        x = history
         for block in self.blocks:
-            x = block(x)
-        return self.mlp(x.mean(1))                                        # AvgPool over time
+            history = block(history)
+        return self.mlp(history.mean(1))                                  # AvgPool over time
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -426,8 +366,7 @@ class PoseHistoryEncoder(nn.Module):
 def embeddings(i, J):
     """eq:embedding, exactly as written: e_i = Duplicate([i; sin i; cos i], J), e_J = [j; sin j; cos j].
     i (B,) -> (B, J, 6) = [e_i; e_J]."""
-    i = i.float()
-    j = torch.arange(J, dtype=torch.float32, device=i.device)
+    i, j = i.float(), torch.arange(J, dtype=torch.float32, device=i.device)
     e_i = torch.stack([i, i.sin(), i.cos()], -1)[:, None].expand(-1, J, -1)   # (B, J, 3)
     e_J = torch.stack([j, j.sin(), j.cos()], -1).expand(i.shape[0], -1, -1)   # (B, J, 3)
     return torch.cat([e_i, e_J], -1)
@@ -435,21 +374,15 @@ def embeddings(i, J):
 
 class Denoiser(nn.Module):
     """eq:coordinate_attn / eq:rotation_attn: f^W(Attn(Q, K, V)) with Q = f^Q([x_noisy; e_i; e_J]) and
-    K = V = f^K(context). The context is F_px for coordinates and [J_pred; F_px] for rotations. The paper
-    omits the transformer's positional encodings from its notation (subsec:method_pc_enc); here a learned
-    per-joint vector is added to both the queries and the keys, so that joint j's query finds joint j's
-    feature without having to learn it from e_J alone.
-
-    eq:rotation_attn adds R_noisy to the rotation denoiser's output ("empirically induced ... for better
-    performance"); `residual` is rotation_residual, on as written and off in the cpu preset, since at the
-    noisy levels R_noisy is mostly noise that the output would have to cancel."""
+    K = V = f^K(context), the context F_px for J and [J_pred; F_px] for R. The paper omits positional encodings from
+    its notation (subsec:method_pc_enc); we add a learned per-joint vector to queries and keys, so joint j's query
+    finds joint j's feature. eq:rotation_attn adds R_noisy to the output ("empirically induced"): `residual`, on as
+    written, off in the cpu preset since at noisy levels R_noisy is mostly noise that the output must cancel."""
 
     def __init__(self, cfg, d_x, d_ctx, residual):
         super().__init__()
-        d = cfg.d_denoiser
-        self.residual = residual
-        self.f_q = mlp(d_x + 6, d, d)
-        self.f_k = mlp(d_ctx, d, d)
+        d, self.residual = cfg.d_denoiser, residual
+        self.f_q, self.f_k = mlp(d_x + 6, d, d), mlp(d_ctx, d, d)
         self.pos = nn.Parameter(torch.randn(cfg.J, d))
         self.blocks = nn.ModuleList(AttnBlock(d, cfg.n_head) for _ in range(cfg.denoiser_blocks))
         self.f_w = nn.Sequential(nn.LayerNorm(d), mlp(d, d, d_x))
@@ -464,8 +397,7 @@ class Denoiser(nn.Module):
         h = self.f_q(torch.cat([x_noisy, e], -1)) + self.pos             # Q's input (B, J, d)
         for block in self.blocks:
             h = block(h, k)
-        out = self.f_w(h)
-        return x_noisy + out if self.residual else out
+        return x_noisy + self.f_w(h) if self.residual else self.f_w(h)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -473,11 +405,8 @@ class Denoiser(nn.Module):
 
 def ddpm_schedule(I, kind="cosine"):
     """abar_i for i = 0..I (eq:diffusion_perturb). The paper calls {beta_i} "decreasing", but with I = 20
-    the usual linear 1e-4..0.02 schedule leaves abar_I ~ 0.8, nowhere near noise; so the default is the
-    cosine schedule of Nichol & Dhariwal (betas clipped at 0.999), whose abar_I ~ 0 (<= 0.01 is required
-    for sampling to start from N(0, I)). "linear" keeps the standard one for comparison. Index 0 is the
-    clean pose: abar_0 = 1, so the last step of the sampler returns x0_pred. Computed in float64.
-    Returns a float64 tensor (I+1,)."""
+    the usual linear 1e-4..0.02 schedule ("linear") leaves abar_I ~ 0.8, nowhere near noise; so the default is Nichol
+    & Dhariwal's cosine schedule (betas clipped at 0.999), abar_I ~ 0. abar_0 = 1 (the pose). -> float64 (I+1,)."""
     if kind == "cosine":
         s = 0.008
         f = torch.cos((torch.arange(I + 1, dtype=torch.float64) / I + s) / (1 + s) * math.pi / 2) ** 2
@@ -512,40 +441,32 @@ def cfm_perturb(z0, z1, t, sigma, eps):
 
 def ot_pair(x0, x1):
     """The 2-Wasserstein minibatch OT plan pi of the OT-CFM perturbation (Tong et al. 2023): with uniform
-    weights and equal batch sizes the exact plan is a permutation. x0 (B, D), x1 (B, D) -> LongTensor p (B,)
-    such that pairing x0[p[k]] with x1[k] minimises sum_k ||x0[p[k]] - x1[k]||^2, exactly.
-
-    The cost is C[a, k] = -2 x0_a . x1_k (||x0_a||^2 and ||x1_k||^2 add the same to every permutation), and
-    the assignment is the Hungarian method as shortest augmenting paths (Kuhn 1955; Jonker & Volgenant 1987):
-    columns k enter one at a time, each by a Dijkstra search on the reduced costs C - u - v, whose potentials
-    keep every matched pair tight, so the final matching is optimal. O(B^3), each scan one numpy row op;
-    every search ends after at most B scans, whatever ties or rounding the costs hold."""
+    weights and equal batch sizes the exact plan is a permutation. x0, x1 (B, D) -> LongTensor p (B,): pairing
+    x0[p[k]] with x1[k] minimises sum_k ||x0[p[k]] - x1[k]||^2 exactly. Cost C[a, k] = -2 x0_a . x1_k (the norms add
+    the same to every permutation); Hungarian method as shortest augmenting paths (Kuhn 1955; Jonker & Volgenant
+    1987), one Dijkstra search per column on the reduced costs C - u - v: O(B^3), each search within B scans."""
     if x0.dim() != 2 or x0.shape != x1.shape:
         raise ValueError(f"ot_pair needs two (B, D) tensors of one shape, got {tuple(x0.shape)}, {tuple(x1.shape)}")
     C = (-2 * x0.detach().double() @ x1.detach().double().T).cpu().numpy().T   # (k, a): column k's row costs
     n = len(C)
     if not np.isfinite(C).all():                                          # no plan: the caller reports the values
         return torch.arange(n, device=x0.device)
-    u, v = np.zeros(n), np.zeros(n + 1)                                   # potentials of the k's and of the a's
-    match = np.full(n + 1, -1)                                            # match[a]: the k on row a; n: virtual
+    u, v, match = np.zeros(n), np.zeros(n + 1), np.full(n + 1, -1)   # potentials of k's, a's; match[a]: row a's k
     for k in range(n):
         match[n], a0 = k, n                                               # start the path at a virtual row
         dist, prev, done = np.full(n + 1, np.inf), np.full(n + 1, n), np.zeros(n + 1, bool)
         while match[a0] >= 0:                                             # until the path reaches a free row
-            done[a0] = True
-            k0 = match[a0]
+            done[a0], k0 = True, match[a0]
             reduced = C[k0] - u[k0] - v[:n]                               # (n,) from the k on row a0
             better = ~done[:n] & (reduced < dist[:n])
             dist[:n][better], prev[:n][better] = reduced[better], a0
-            a1 = int(np.argmin(np.where(done[:n], np.inf, dist[:n])))
-            delta = dist[a1]
+            a0 = int(np.argmin(np.where(done[:n], np.inf, dist[:n])))
+            delta = dist[a0]
             u[match[done]] += delta                                       # keep the scanned pairs tight
             v[done] -= delta
             dist[:n][~done[:n]] -= delta
-            a0 = a1
         while a0 != n:                                                    # flip the path back to the start
-            match[a0] = match[prev[a0]]
-            a0 = prev[a0]
+            match[a0], a0 = match[prev[a0]], prev[a0]
     plan = np.empty(n, dtype=np.int64)
     plan[match[:n]] = np.arange(n)                                        # plan[k]: the row a of column k
     return torch.from_numpy(plan).to(x0.device)
@@ -559,8 +480,7 @@ def smooth_l1(pred, target, tau=0.01):
 
 
 def pose_loss(pred, target):
-    """eq:loss_fn: L = (1/J) SmoothL1(X_pred, X_gt), summed over each pose's J x 9 values, divided by J,
-    averaged over the batch. pred, target (B, J, 9) -> scalar."""
+    """eq:loss_fn: L = (1/J) SmoothL1(X_pred, X_gt), summed over each pose's J x 9 values, batch-averaged -> scalar."""
     return smooth_l1(pred, target).sum((-2, -1)).mean() / pred.shape[-2]
 
 
@@ -575,8 +495,7 @@ def mpjpe(pred_joints, gt_joints):
 def geodesic_angle(pred_6d, gt_6d):
     """Per-joint geodesic angle (radians) between the rotations of two 6D tensors (..., 6) -> (...)."""
     R = rotation_6d_to_matrix(pred_6d).transpose(-1, -2) @ rotation_6d_to_matrix(gt_6d)
-    cos = (R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
-    return cos.clamp(-1, 1).acos()
+    return ((R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1).acos()   # cos -> angle
 
 
 def angular_error(pred_6d, gt_6d):
@@ -597,14 +516,12 @@ class Point2Pose(nn.Module):
 
     @staticmethod
     def from_checkpoint(path, device="cpu"):
-        """The model of a train.py checkpoint, built from its own config (model.cfg): a Point2Pose, or a Movin for
-        a --model movin file. CheckpointError (one line) for a missing, truncated, foreign or mismatched file."""
+        """The model (Point2Pose or Movin) of a train.py checkpoint, built from its own config; see load_checkpoint."""
         return load_checkpoint(path, device)[0]
 
     def __init__(self, cfg):
         super().__init__()
-        self.cfg = cfg
-        self.point_encoder = PointEncoder(cfg)
+        self.cfg, self.point_encoder = cfg, PointEncoder(cfg)
         self.history_encoder = None if cfg.no_pose_point else PoseHistoryEncoder(cfg)
         k_px = cfg.k_p + (0 if cfg.no_pose_point else cfg.k_x)
         if cfg.joint_denoiser:                                            # ablation (f)
@@ -616,51 +533,37 @@ class Point2Pose(nn.Module):
 
     def check_inputs(self, points, history, target=None, check_finite=True):
         """One ValueError line for bad input, before anything deep in torch can fail on it. Returns (points,
-        history, target) in the model's dtype (float64 and float16 are cast; integer, bool and non-tensors
-        are refused). check_finite=False skips the NaN / inf scan, for data checked when it loaded."""
+        history, target) cast to the model's dtype (integer, bool, non-tensor refused); check_finite: NaN / inf scan."""
         cfg, dtype = self.cfg, next(self.parameters()).dtype
-        named = (("points", points), ("history", history), ("target", target))
+        named = [(n, x) for n, x in (("points", points), ("history", history), ("target", target)) if x is not None]
         for name, x in named:
-            if x is not None and not torch.is_tensor(x):
-                raise ValueError(f"{name} must be a torch.Tensor, got {type(x).__module__}.{type(x).__name__}")
-            if x is not None and not x.is_floating_point():
-                raise ValueError(f"{name} must be a floating-point tensor (metres), got {x.dtype}")
-        if points.dim() != 4 or points.shape[-1] != 3:
-            raise ValueError(f"points must be (B, T, N, 3), got {tuple(points.shape)}")
-        B, T, N, _ = points.shape
-        if B == 0:
-            raise ValueError("points has B=0 windows; give at least one")
-        if not 2 <= T <= cfg.T:
-            raise ValueError(f"points has T={T} frames; this model takes 2 <= T <= {cfg.T} (its training T)")
-        if N < max(cfg.M, cfg.G):
-            raise ValueError(f"points has N={N} points per frame, fewer than the patch size M={cfg.M} or the "
-                             f"G={cfg.G} patch centres")
-        if tuple(history.shape) != (B, T - 1, cfg.J, 9):
-            raise ValueError(f"history must be (B, T-1, J, 9) = {(B, T - 1, cfg.J, 9)}, got {tuple(history.shape)}")
-        if target is not None and tuple(target.shape) != (B, cfg.J, 9):
-            raise ValueError(f"target must be (B, J, 9) = {(B, cfg.J, 9)}, got {tuple(target.shape)}")
-        out = []
+            if not torch.is_tensor(x) or not x.is_floating_point():
+                raise ValueError(f"{name} must be a floating-point torch.Tensor (metres), got "
+                                 f"{x.dtype if torch.is_tensor(x) else type(x).__module__ + '.' + type(x).__name__}")
+        B, T, N = points.shape[:3] if points.dim() == 4 and points.shape[-1] == 3 else (0, 0, 0)
+        if B == 0 or not 2 <= T <= cfg.T or N < max(cfg.M, cfg.G):
+            raise ValueError(f"points must be (B, T, N, 3) with B >= 1, 2 <= T <= {cfg.T} (the training T) and "
+                             f"N >= max(M, G) = {max(cfg.M, cfg.G)}, got {tuple(points.shape)}")
+        for name, x, shape in (("history", history, (B, T - 1, cfg.J, 9)), ("target", target, (B, cfg.J, 9))):
+            if x is not None and tuple(x.shape) != shape:
+                raise ValueError(f"{name} must be {shape} ({'B, T-1, J, 9' if name == 'history' else 'B, J, 9'}), "
+                                 f"got {tuple(x.shape)}")
         for name, x in named:
-            if x is not None and check_finite and not torch.isfinite(x.to(dtype)).all():
+            if check_finite and not torch.isfinite(x.to(dtype)).all():
                 what = "NaN or inf values" if not torch.isfinite(x).all() else f"values beyond the range of {dtype}"
                 raise ValueError(f"{name} contains {what}")
-            out.append(None if x is None else x.to(dtype))
-        return out
+        return [None if x is None else x.to(dtype) for x in (points, history, target)]
 
     def encode(self, points, history):
         """eq:pc_imu_feature: F_px = [F_x; Duplicate(F_p^st, J)]. (B, T, N, 3), (B, T-1, J, 9) -> (B, J, k_px).
         Ablation (e) drops F_x: F_px = Duplicate(F_p^st, J)."""
-        if self.cfg.pc_last_frame_only:                                   # tab:supp_ablation
-            points = points[:, -1:]
+        points = points[:, -1:] if self.cfg.pc_last_frame_only else points   # tab:supp_ablation
         f_p = self.point_encoder(points)[:, None].expand(-1, self.cfg.J, -1)   # Duplicate(F_p^st, J) (B, J, k_p)
-        if self.history_encoder is None:
-            return f_p
-        return torch.cat([self.history_encoder(history), f_p], -1)       # F_x (B, J, k_x) first
+        return f_p if self.history_encoder is None else torch.cat([self.history_encoder(history), f_p], -1)
 
     def denoise(self, x_noisy, f_px, i):
         """eq:denoising_coord_rotation, eq:denoising_overview: J_pred = f_J(J_noisy, F_px, e_i, e_J), then
-        R_pred = f_R(R_noisy, J_pred, F_px, e_i, e_J); X_pred = [J_pred; R_pred].
-        x_noisy (B, J, 9), f_px (B, J, k_px), i a number or (B,) -> (B, J, 9)."""
+        R_pred = f_R(R_noisy, J_pred, F_px, e_i, e_J). x_noisy (B, J, 9), f_px (B, J, k_px), i (B,) or one -> X_pred."""
         e = embeddings(torch.as_tensor(i, device=x_noisy.device).expand(len(x_noisy)), self.cfg.J)   # (B, J, 6)
         if self.cfg.joint_denoiser:                                       # ablation (f)
             return self.denoiser_X(x_noisy, self.denoiser_X.keys(f_px), e)
@@ -685,15 +588,10 @@ class Point2Pose(nn.Module):
 
     def loss(self, points, history, target, generator=None, rows=None, check_finite=True):
         """alg:algorithm_train: F_px, then i ~ Uniform, X_i = Perturb(X_gt, i), X_pred_i = denoise, eq:loss_fn.
-
-        The paper draws i uniformly from [0, I] (train_i_closed). Otherwise we draw the levels the sampler
-        visits: DM i in {1..I} (i = 0 is the clean pose, abar_0 = 1), OT-CFM i in {0..I-1} (i = I is the pose).
-        rows (a slice, None: all): the rows whose mean loss this call computes. The draws and the OT plan are
-        the whole batch's, so K data-parallel processes that each take 1/K of a batch give the one-process
-        loss of that batch (train.py under torchrun). Returns a scalar."""
-        cfg = self.cfg
+        The paper draws i uniformly from [0, I] (train_i_closed); otherwise the sampler's levels: DM {1..I}, OT-CFM
+        {0..I-1}. rows (a slice): the rows whose loss is computed, with the whole batch's draws and OT plan (DDP)."""
+        cfg, rows = self.cfg, (slice(None) if rows is None else rows)
         points, history, target = self.check_inputs(points, history, target, check_finite)
-        rows = slice(None) if rows is None else rows
         B = len(target)
         turn = cfg.heading_jitter * torch.randn(B, generator=generator, device=target.device)   # the frame's error
         points, history, Rz = to_heading_frame(cfg, points, history, turn)
@@ -703,8 +601,7 @@ class Point2Pose(nn.Module):
             return pose_loss(self.denoise(torch.zeros_like(target[rows]), f_px, 0), target[rows])
         lo, hi = (0, cfg.I + 1) if cfg.train_i_closed else ((1, cfg.I + 1) if cfg.generative == "dm" else (0, cfg.I))
         i = torch.randint(lo, hi, (B,), generator=generator, device=target.device)
-        x_noisy = self.perturb(target, i, generator)                      # (B, J, 9)
-        return pose_loss(self.denoise(x_noisy[rows], f_px, i[rows]), target[rows])
+        return pose_loss(self.denoise(self.perturb(target, i, generator)[rows], f_px, i[rows]), target[rows])
 
     def forward(self, *args, **kwargs):
         """`loss`: DistributedDataParallel runs a module's forward, so under torchrun train.py calls the loss so."""
@@ -713,15 +610,10 @@ class Point2Pose(nn.Module):
     @torch.inference_mode()
     def sample(self, points, history, method=None, generator=None, steps=None):
         """alg:algorithm_inference (DM) and eq:cfm_inference_perturb (OT-CFM): X_pred (B, J, 9) from noise.
-
-        F_px once; then the J chain to its end, then the R chain, whose denoiser at level i reads the J chain's
-        J_pred_i (eq:rotation_attn); ablation (f) has one chain for X. `denoising_chain` is the loop of each.
-        steps in [1, I] (None: I): DM takes a DDIM subsequence of the levels, OT-CFM t = k / steps.
-        The noise is drawn window by window (`window_noise`), so a window's prediction depends on the
-        generator and on its place in the batch only, except with "literal_batch_ot", whose noise is paired
-        over the batch. A non-finite prediction (inputs far outside metres) is a ValueError, not NaN poses."""
-        cfg = self.cfg
-        method, steps = method or cfg.generative, cfg.I if steps is None else steps
+        F_px once; the J chain to its end, then the R chain, whose level i reads J_pred_i (eq:rotation_attn); ablation
+        (f): one chain. steps in [1, I] (None: I): DM takes a DDIM subsequence of the levels, OT-CFM t = k / steps;
+        noise per window (`window_noise`; "literal_batch_ot": paired over the batch); non-finite output: ValueError."""
+        cfg, method, steps = self.cfg, method or self.cfg.generative, self.cfg.I if steps is None else steps
         if method not in ("dm", "cfm"):
             raise ValueError(f"method must be 'dm' or 'cfm', got {method!r}")
         if isinstance(steps, bool) or not isinstance(steps, int) or not 1 <= steps <= cfg.I:
@@ -729,13 +621,12 @@ class Point2Pose(nn.Module):
         inputs, history, _ = self.check_inputs(points, history)
         points, history, Rz = to_heading_frame(cfg, inputs, history)
         f_px = self.encode(points, history)                               # (B, J, k_px)
-        B = len(f_px)
         if cfg.regression:
-            x = self.denoise(torch.zeros(B, cfg.J, 9, device=f_px.device), f_px, 0)
+            x = self.denoise(torch.zeros(len(f_px), cfg.J, 9, device=f_px.device), f_px, 0)
         else:
             # X_I (DM) or X_0 (OT-CFM), then per step: DM one noise; literal OT-CFM (eps, Z_0) but at the end
             n = 1 + steps if method == "dm" else 1 if cfg.cfm_sampler == "euler" else 2 * steps - 1
-            noise = window_noise(B, n, cfg.J, generator, f_px.device)    # (n, B, J, 9)
+            noise = window_noise(len(f_px), n, cfg.J, generator, f_px.device)   # (n, B, J, 9)
             levels = (torch.linspace(cfg.I, 0, steps + 1).round().long().tolist() if method == "dm"
                       else [k * cfg.I / steps for k in range(steps)] + [cfg.I])
             if cfg.joint_denoiser:
@@ -752,19 +643,15 @@ class Point2Pose(nn.Module):
 
     def denoising_chain(self, denoiser, keys, noise, levels, method):
         """One loop of alg:algorithm_inference: from x = noise[0], at each level i_k the prediction
-        pred_k = denoiser(x, keys_k, e_{i_k}), then the step to level i_{k+1}:
-        DM:     ddim_step (eq:dm_inference_perturb_coord, _rotation) with noise[k+1];
-        OT-CFM: "literal"  x = Perturb_OT-CFM(pred_k, i_{k+1}) (eq:cfm_inference_perturb) with fresh
-                           eps = noise[2k+1] and Z_0 = noise[2k+2], the OT plan of one window being that pair;
-                "literal_batch_ot" the same with Z_0 OT-paired with the batch's pred_k (`ot_pair`);
-                "euler"    x + (t' - t) (pred_k - x) / (1 - t), the ODE step with the noise kept.
-        keys: `Denoiser.keys` of the context, (B, J, d) for every level or (S, B, J, d) one per level. The output
-        is the last prediction (DM: abar_0 = 1 makes the last step return it). -> (S, B, J, d_x) predictions."""
-        cfg, x, preds = self.cfg, noise[0], []
-        B, abar = len(x), self.abar.tolist()
+        pred_k = denoiser(x, keys_k, e_{i_k}) (keys (B, J, d) or (S, B, J, d)), then the step to level i_{k+1}.
+        DM: ddim_step (eq:dm_inference_perturb_coord, _rotation) with noise[k+1]. OT-CFM "literal": x =
+        Perturb_OT-CFM(pred_k, i_{k+1}) (eq:cfm_inference_perturb), fresh eps = noise[2k+1], Z_0 = noise[2k+2] (one
+        window's OT plan is that pair); "literal_batch_ot": Z_0 OT-paired with the batch's pred_k (`ot_pair`); "euler":
+        x + (t' - t) (pred_k - x) / (1 - t), the ODE step with the noise kept. -> the predictions (S, B, J, d_x)."""
+        cfg, x, preds, abar = self.cfg, noise[0], [], self.abar.tolist()
         e = embeddings(torch.tensor(levels[:-1], dtype=torch.float32, device=x.device), cfg.J)   # (S, J, 6)
         for k, i in enumerate(levels[:-1]):
-            preds.append(denoiser(x, keys if keys.dim() == 3 else keys[k], e[k].expand(B, -1, -1)))
+            preds.append(denoiser(x, keys if keys.dim() == 3 else keys[k], e[k].expand(len(x), -1, -1)))
             pred, nxt = preds[-1], levels[k + 1]
             if method == "dm":
                 x = ddim_step(x, pred, abar[i], abar[nxt], cfg.eta, noise[k + 1])
@@ -779,9 +666,7 @@ class Point2Pose(nn.Module):
 
 
 def window_noise(B, n, J, generator, device):
-    """n draws of N(0, I) (J, 9) for each of B windows, (n, B, J, 9). Window b's draws are one call after
-    windows 0..b-1's, so they depend on the generator and on b only, not on B (in one (B, J, 9) call a row's
-    values can change with B)."""
+    """n draws of N(0, I) (J, 9) per window -> (n, B, J, 9); window b's follow 0..b-1's, so depend on b, not on B."""
     return torch.stack([torch.randn(n, J, 9, generator=generator, device=device) for _ in range(B)], 1)
 
 
@@ -798,15 +683,13 @@ def rot_z(a):
 
 def heading_rotation(root_6d, turn=None):
     """R_z(-psi) (B, 3, 3), psi the heading (yaw about z) of the root's lateral axis, the first column of its
-    rotation: the pelvis' left-right axis stays nearly horizontal when the body bends. root_6d (B, 6); turn
-    (B,) radians added to psi, or None."""
+    rotation (the pelvis' left-right axis stays nearly horizontal when the body bends). root_6d (B, 6); turn (B,)."""
     psi = torch.atan2(root_6d[:, 1], root_6d[:, 0])
     return rot_z(-(psi if turn is None else psi + turn))
 
 
 def rotate_pose(X, Rz):
-    """Turn poses X (B, ..., J, 9) by Rz (B, 3, 3): the coordinates and the root's rotation (its 6D columns)
-    turn, the other local rotations are relative to their parents and do not."""
+    """Turn poses X (B, ..., J, 9) by Rz (B, 3, 3): the coordinates and the root's 6D rotation; the others are local."""
     Rt = Rz.transpose(1, 2).reshape(Rz.shape[0], *[1] * (X.dim() - 3), 3, 3)   # row vectors: x @ Rz^T
     X = X.clone()
     X[..., :3] = X[..., :3] @ Rt
@@ -816,12 +699,9 @@ def rotate_pose(X, Rz):
 
 def to_heading_frame(cfg, points, history, turn=None):
     """heading_frame: turn the clouds (B, T, N, 3) and the history (B, T-1, J, 9) about z by R_z(-psi), psi the
-    heading of the last history pose's root (`heading_rotation`), so that the model always sees the body
-    facing one way; `sample` turns its prediction back. Returns points, history, R_z (None when off). Why: a
-    subject's heading is uniform over 360 degrees in the world frame, which a small model learns slowly. In a
-    rollout the heading comes from the model's own last prediction, so training passes a random turn
-    (B,) (N(0, heading_jitter^2)) of the frame, clouds and poses together. Ablation (e) turns it off as well,
-    since the angle is read from the history that (e) must not see."""
+    last history root's heading, so the model always sees the body facing one way (a world-frame heading is uniform
+    over 360 degrees, slow for a small model to learn) -> points, history, R_z (None when off; off in ablation (e)).
+    Training adds a turn (B,) ~ N(0, heading_jitter^2): a rollout's heading comes from the model's own prediction."""
     if not cfg.heading_frame or cfg.no_pose_point:
         return points, history, None
     Rz = heading_rotation(history[:, -1, 0, 3:], turn)                  # (B, 3, 3)
@@ -832,31 +712,21 @@ def to_heading_frame(cfg, points, history, turn=None):
 # MOVIN (Jang et al. 2023, arXiv 2309.09314), the baseline of tab:cmp_baselines and tab:cmp_baselines_ar
 
 def gaussian_kl(mu_q, logvar_q, mu_p, logvar_p):
-    """KL(N(mu_q, diag e^logvar_q) || N(mu_p, diag e^logvar_p)), summed over the latent, averaged over the batch:
-    (1/2) sum [logvar_p - logvar_q + (e^logvar_q + (mu_q - mu_p)^2) / e^logvar_p - 1]. (B, z) each -> scalar."""
+    """KL(N(mu_q, diag e^logvar_q) || N(mu_p, diag e^logvar_p)), summed over z, batch mean: (B, z) each -> scalar."""
     kl = logvar_p - logvar_q + (logvar_q.exp() + (mu_q - mu_p).square()) / logvar_p.exp() - 1
     return 0.5 * kl.sum(-1).mean()
 
 
 class Movin(nn.Module):
     """MOVIN: an autoregressive conditional VAE of the current pose X_t given the point clouds and the previous pose.
-
-    Feature encoder: a PointNet++ single-scale encoder per frame (FPS to G centres, a ball query of sa_radius,
-    a set abstraction, then a global one) gives one token per cloud; an MLP of the previous pose X_(t-1) gives
-    one more; a transformer block over the T + 1 tokens (learned positions, the last cloud always at the last
-    cloud position, so T1 < T runs) aggregates them over time. The condition c (B, 2 d) is [the current
-    cloud's token; the previous pose's token] after it.
-    CVAE: posterior q(z | X_t, c) and learned prior p(z | c), diagonal Gaussians; a mixture-of-experts pose
-    generator (expert weights blended by a gate of [z; c], as in MANN / Motion VAE) maps [z; c] to X_t.
-    Training: z ~ q by reparameterisation, L = MSE(X_pred, X_gt) + beta KL(q || p) (`loss`). Test: z ~ p(z | c).
-    Inputs and outputs are Point2Pose's (sec:supp_exp_detail: coordinates and 6D rotations, no velocities or
-    contacts); width d = d_model, G and sa_radius / sa_nsample are shared with Point2Pose's fields.
-    """
+    Encoder: a PointNet++ token per cloud and an MLP token of X_(t-1), a transformer block over the T + 1 tokens;
+    c (B, 2 d) = [the current cloud's token; the pose's token]. CVAE: posterior q(z | X_t, c), learned prior p(z | c),
+    diagonal Gaussians; a mixture-of-experts generator (as in MANN / Motion VAE) maps [z; c] to X_t. Training: z ~ q,
+    L = MSE + beta KL(q || p); test: z ~ p(z | c). d = d_model; inputs, outputs (sec:supp_exp_detail), G: as ours."""
 
     def __init__(self, cfg):
         super().__init__()
-        self.cfg = cfg
-        d, dz, J = cfg.d_model, cfg.z_dim, cfg.J
+        self.cfg, d, dz, J = cfg, cfg.d_model, cfg.z_dim, cfg.J
         # feature encoder
         self.sa1 = mlp(6, 64, 128, last_act=True)                         # per point of a ball: [xyz - centre; xyz]
         self.sa2 = mlp(128 + 3, 256, d)                                   # global SA over the G centres
@@ -865,8 +735,7 @@ class Movin(nn.Module):
         self.temporal = AttnBlock(d, cfg.n_head)
         # CVAE: posterior, prior, mixture-of-experts generator
         self.target_enc = mlp(J * 9, 256, d)                              # X_t -> the posterior's input
-        self.posterior = mlp(3 * d, 256, 2 * dz)                          # q(z | X_t, c): [mu; logvar]
-        self.prior = mlp(2 * d, 256, 2 * dz)                              # p(z | c): [mu; logvar]
+        self.posterior, self.prior = mlp(3 * d, 256, 2 * dz), mlp(2 * d, 256, 2 * dz)   # q(z | X_t, c), p(z | c)
         self.gate = mlp(dz + 2 * d, 64, cfg.experts)
         widths = (dz + 2 * d, 256, 256, J * 9)
         self.W = nn.ParameterList(nn.Parameter(torch.empty(cfg.experts, a, b)) for a, b in zip(widths[:-1], widths[1:]))
@@ -879,22 +748,18 @@ class Movin(nn.Module):
 
     def encode(self, points, history):
         """The condition c (B, 2 d) from P (B, T, N, 3) and the previous pose X_(t-1) = history[:, -1]."""
-        cfg = self.cfg
-        B, T, N, _ = points.shape
+        cfg, (B, T, N, _) = self.cfg, points.shape
         flat = points.reshape(B * T, N, 3)
         centres = gather_points(flat, farthest_point_sample(flat, min(cfg.G, N)))      # (BT, G, 3)
         ball = gather_points(flat, ball_query(centres, flat, cfg.sa_radius, cfg.sa_nsample))  # (BT, G, ns, 3)
         h = self.sa1(torch.cat([(ball - centres[:, :, None]) / cfg.sa_radius, ball], -1))    # (BT, G, ns, 128)
-        h = torch.cat([maxpool(h, 2), centres], -1)                                     # (BT, G, 131)
-        f_p = maxpool(self.sa2(h), 1).view(B, T, -1)                                    # (B, T, d)
+        f_p = maxpool(self.sa2(torch.cat([maxpool(h, 2), centres], -1)), 1).view(B, T, -1)   # (B, T, d)
         f_x = self.pose_enc(history[:, -1].flatten(1))[:, None]                         # (B, 1, d)
-        pos = torch.cat([self.pos_t[cfg.T - T:cfg.T], self.pos_t[cfg.T:]])              # (T + 1, d)
-        tokens = self.temporal(torch.cat([f_p, f_x], 1) + pos)                          # (B, T + 1, d)
+        tokens = self.temporal(torch.cat([f_p, f_x], 1) + torch.cat([self.pos_t[cfg.T - T:cfg.T], self.pos_t[cfg.T:]]))
         return torch.cat([tokens[:, -2], tokens[:, -1]], -1)                            # c (B, 2 d)
 
     def generate(self, z, c):
-        """Pose generator: X = MoE([z; c]), each layer y = sum_e g_e (x W_e + b_e), g = softmax(gate([z; c])).
-        z (B, z_dim), c (B, 2 d) -> X_pred (B, J, 9)."""
+        """X = MoE([z; c]): each layer sum_e g_e (x W_e + b_e), g = softmax(gate([z; c])). z, c -> X_pred (B, J, 9)."""
         x = torch.cat([z, c], -1)
         g = F.softmax(self.gate(x), -1)                                                 # (B, E)
         for k, (W, b) in enumerate(zip(self.W, self.b)):
@@ -909,18 +774,15 @@ class Movin(nn.Module):
 
     def terms(self, points, history, target, generator=None, rows=None, check_finite=True):
         """(reconstruction, KL): MSE(X_pred, X_gt) summed over a pose's J x 9 values / J, averaged over the batch,
-        with z = mu_q + sigma_q eps ~ q(z | X_t, c); and KL(q(z | X_t, c) || p(z | c)). rows, check_finite:
-        as in Point2Pose.loss (eps is drawn for the whole batch, the model runs on `rows`)."""
+        with z = mu_q + sigma_q eps ~ q(z | X_t, c); and KL(q || p). rows, check_finite: as in Point2Pose.loss."""
         points, history, target = self.check_inputs(points, history, target, check_finite)
         rows = slice(None) if rows is None else rows
         eps = torch.randn((len(target), self.cfg.z_dim), generator=generator, device=target.device)[rows]
-        points, history, target = points[rows], history[rows], target[rows]
-        c = self.encode(points, history)
+        c, target = self.encode(points[rows], history[rows]), target[rows]
         mu_q, logvar_q = self.gaussian(self.posterior, torch.cat([self.target_enc(target.flatten(1)), c], -1))
         mu_p, logvar_p = self.gaussian(self.prior, c)
         x_pred = self.generate(mu_q + (0.5 * logvar_q).exp() * eps, c)
-        rec = (x_pred - target).square().sum((-2, -1)).mean() / self.cfg.J
-        return rec, gaussian_kl(mu_q, logvar_q, mu_p, logvar_p)
+        return (x_pred - target).square().sum((-2, -1)).mean() / self.cfg.J, gaussian_kl(mu_q, logvar_q, mu_p, logvar_p)
 
     def loss(self, points, history, target, generator=None, rows=None, check_finite=True):
         """L = reconstruction + beta KL (the negative ELBO with a weighted KL). Returns a scalar."""
@@ -929,9 +791,8 @@ class Movin(nn.Module):
 
     @torch.no_grad()
     def sample(self, points, history, method=None, generator=None, steps=None):
-        """X_pred (B, J, 9) = generate(z, c) with z ~ p(z | c), one draw per window: window b's noise depends on
-        the generator and on b only. MOVIN has no sampler and no iterations: method must be None or "movin",
-        steps None; inputs are checked and cast by `check_inputs`."""
+        """X_pred (B, J, 9) = generate(z, c) with z ~ p(z | c), one draw per window (window b's noise depends on the
+        generator and on b only). MOVIN has no sampler and no iterations: method None or "movin", steps None."""
         if method not in (None, "movin"):
             raise ValueError(f"MOVIN has no sampling method; method must be None or 'movin', got {method!r}")
         if steps is not None:
@@ -975,8 +836,7 @@ def config_to_dict(cfg):
 def config_from_dict(d):
     """Rebuild a Point2PoseConfig from a checkpoint's dict; ValueError names the first bad field. Fields of
     experiments that have left the code are accepted at their 'off' value (how such a file trained)."""
-    names = {f.name for f in fields(Point2PoseConfig)}
-    d = dict(d)
+    names, d = {f.name for f in fields(Point2PoseConfig)}, dict(d)
     for k, off in (("history_residual", "none"), ("joint_cloud", False), ("history_rollout_k", 0)):
         v = d.pop(k, off)
         if v != off:
@@ -1006,10 +866,7 @@ def save_checkpoint(path, ckpt):
 
 def load_checkpoint(path, device="cpu"):
     """Read a Point2Pose checkpoint and rebuild its model from its own config -> (model, cfg, ckpt).
-
-    CheckpointError (one line) for a missing, truncated, foreign or mismatched file. torch.load(weights_only=True)
-    only rebuilds tensors and plain containers, so a file crafted to run code when unpickled is refused before
-    anything runs."""
+    CheckpointError (one line) for a missing, truncated, foreign or mismatched file; weights_only: nothing runs."""
     if not os.path.isfile(path):
         raise CheckpointError(f"checkpoint not found: {path}")
     try:
@@ -1039,9 +896,8 @@ def load_checkpoint(path, device="cpu"):
 # Streaming: one frame in, one pose out
 
 def sample_cloud(points, N, generator=None):
-    """A raw cloud (n, 3), n >= 1, as the model's N points: FPS to N (from index 0) when n > N, the cloud as it
-    is when n = N (FPS would choose all of it), and when n < N all n points followed by N - n of them drawn
-    with replacement from generator (data._subsample pads short frames the same way). -> (N, 3)."""
+    """A raw cloud (n, 3), n >= 1, as the model's N points (N, 3): FPS to N (from index 0) when n > N, as it is when
+    n = N, and when n < N all n points then N - n drawn with replacement from generator (as data._subsample pads)."""
     n = points.shape[0]
     if n > N:
         return points[farthest_point_sample(points[None], N)[0]]
@@ -1052,23 +908,14 @@ def sample_cloud(points, N, generator=None):
 
 
 class Point2PoseTracker:
-    """Streaming inference (sample.py --history ar, --bench): one world-frame cloud per frame in, the frame's
-    pose out, the model's own predictions as the pose history. The one code path of rollouts.
-
-    step(points) with points (n, 3), any n >= 1: `sample_cloud` to N points, centre it on its centroid, keep
-    the last T clouds, and run model.sample on the window with the last T-1 poses as the history. The
-    first T-1 frames after reset fill the window: their poses are the initial history's (reset(pose), or
-    N(0, I) drawn from generator, as sample.py --init noise starts).
-    batch = B streams advance together: step then takes a list of B clouds (or a (B, n, 3) tensor) and returns
-    (B, J, 9) poses and (B, 3) centres; `streams` (indices) advances only those. frames: the window T1 <= T;
-    n_points: the N the clouds are sampled to (default: the model's N)."""
+    """Streaming inference, the one code path of rollouts (sample.py --history ar, --bench): one world-frame cloud
+    per frame in, its pose out, the model's own predictions as the history; the first T-1 frames after reset fill the
+    window with the initial history's poses (reset(pose), or N(0, I)). B streams; frames: T1 <= T; n_points: N."""
 
     def __init__(self, model, method=None, steps=None, generator=None, batch=1, frames=None, n_points=None):
-        cfg = model.cfg
-        self.model, self.generator, self.B = model, generator, batch
+        cfg, self.model, self.generator, self.B, self.steps = model.cfg, model, generator, batch, steps
         self.movin = isinstance(model, Movin)
         self.method = method or ("movin" if self.movin else cfg.generative)
-        self.steps = steps
         self.T, self.N = frames or cfg.T, n_points or cfg.N
         if self.method not in (("movin",) if self.movin else ("dm", "cfm")):
             raise ValueError(f"method must be 'dm' or 'cfm' (a MOVIN model: None), got {self.method!r}")
@@ -1100,8 +947,7 @@ class Point2PoseTracker:
 
     def centred(self, clouds):
         """Raw clouds (a list of (n, 3)) -> the model's N points each, centred (b, N, 3), and the centres (b, 3)."""
-        p = next(self.model.parameters())
-        out = []
+        p, out = next(self.model.parameters()), []
         for c in clouds:
             if not torch.is_tensor(c) or not c.is_floating_point() or c.dim() != 2 or c.shape[1] != 3 or len(c) < 1:
                 raise ValueError(f"each cloud must be a floating-point (n, 3) tensor with n >= 1, got "
@@ -1115,9 +961,8 @@ class Point2PoseTracker:
 
     @torch.inference_mode()
     def step(self, points, streams=None):
-        """One frame: points (n, 3) -> (pose (J, 9), centre (3,)); or B clouds (a list or (B, n, 3)), or as many
-        as `streams` lists, -> ((b, J, 9), (b, 3)). The pose is in the world frame's orientation, root-relative;
-        the centre is the shift that took the cloud to the model's frame."""
+        """One frame: points (n, 3) -> (pose (J, 9), centre (3,)); or B clouds (a list or (B, n, 3)), or as many as
+        `streams` lists, -> ((b, J, 9), (b, 3)): root-relative poses in the world's orientation, the clouds' shifts."""
         m, T = self.model, self.T
         single = torch.is_tensor(points) and points.dim() == 2
         clouds = [points] if single else list(points)
