@@ -18,6 +18,10 @@ T frames of a window, N points, J joints, H x W depth-map pixels.
     python data.py --build [--size tiny|default|full]      build the cache (data_cache/)
     python data.py --show PATH                             a PNG: depth maps, segmented clouds, skeletons
     python data.py --render-amass IN.npz ... --out OUT.npz  motion capture in, clouds out (--dataset npz:OUT.npz)
+
+Every output (caches, --out, --show, sample.py's plots) is written atomically: a temporary file, renamed when whole,
+removed on failure; an existing --out or --show is kept unless --overwrite is given. Ctrl-C is one line of what was
+saved, exit code 130.
 """
 
 import argparse
@@ -26,6 +30,7 @@ import functools
 import math
 import multiprocessing as mp
 import os
+import signal
 import sys
 import time
 import zipfile
@@ -978,21 +983,58 @@ def savez_atomic(path, **arrays):
         np.savez(f, **arrays)
 
 
-def read_npz(path):
-    """All arrays of an .npz as a dict; ValueError with one line for a missing, empty, truncated or non-.npz file."""
+class WriteError(ValueError):
+    """An output or a cache that cannot be written (a full disk, a read-only folder): a ValueError of one line, as
+    the CLIs report them."""
+
+
+@contextlib.contextmanager
+def reported_write(path, hint=""):
+    """An OSError while writing `path` becomes one WriteError line that names it (atomic_output left no temporary)."""
+    try:
+        yield
+    except OSError as e:
+        raise WriteError(f"could not write {path} ({e.strerror or e}){hint}") from None
+
+
+CACHE_HINT = "; give a writable cache folder with room (--data-root; data.py --root)"
+
+
+def write_cache(path, **arrays):
+    """savez_atomic; a failed write (a full disk) is one WriteError line and leaves no temporary file."""
+    with reported_write(path, CACHE_HINT):
+        savez_atomic(path, **arrays)
+
+
+def check_cache_folder(root):
+    """Before a long build or FPS whose result goes to the cache folder root: one WriteError line where root cannot
+    be created or written (read-only), instead of a failure at the end."""
+    try:
+        probe_dir(root)
+    except OSError as e:
+        why = "a file, not a folder" if os.path.isfile(root) else e.strerror or e
+        raise WriteError(f"cannot write the cache in {root} ({why}){CACHE_HINT}") from None
+
+
+def read_npz(path, keys=None):
+    """The arrays of an .npz as a dict (only `keys`, those present, if given); ValueError with one line for a missing,
+    empty, unreadable, truncated or non-.npz file."""
     if not os.path.isfile(path):
         raise ValueError(f"{path}: no such file")
     if os.path.getsize(path) == 0:
         raise ValueError(f"{path}: empty file, expected an .npz archive")
-    with open(path, "rb") as f:
-        magic = f.read(6)
+    try:
+        with open(path, "rb") as f:
+            magic = f.read(6)
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read it ({e.strerror or e})") from None
     if magic == b"\x93NUMPY":
         raise ValueError(f"{path}: a single .npy array, expected an .npz archive of named arrays")
     if not magic.startswith(b"PK"):
         raise ValueError(f"{path}: not an .npz archive (a zip of named arrays), starts with {magic!r}")
     try:
-        with np.load(path, allow_pickle=False) as f:
-            return dict(f)                                          # read each array once
+        with np.load(path, allow_pickle=False) as f:              # read each array once
+            return {k: f[k] for k in f.files if keys is None or k in keys}
     except (OSError, EOFError, ValueError, zipfile.BadZipFile, zlib.error) as e:
         first = (str(e).strip().splitlines() or [type(e).__name__])[0]
         raise ValueError(f"{path}: unreadable .npz (truncated or corrupt?): {first}") from None
@@ -1007,7 +1049,10 @@ def load_cache(path):
         return read_npz(path)
     except ValueError as e:
         print(f"{e}; deleting the damaged cache and building it again", file=sys.stderr)
-        os.remove(path)
+        try:
+            os.remove(path)
+        except OSError as err:
+            raise WriteError(f"cannot delete the damaged cache {path} ({err.strerror or err}){CACHE_HINT}") from None
         return None
 
 
@@ -1016,18 +1061,16 @@ def build(size="default", seed=0, views=1, path=None, workers=2):
     jobs = [(size, seed, views, tk) for tk in takes(size, seed)]
     t0, seqs = time.time(), []
     progress = Progress(sum(tk[4] for *_, tk in jobs), f"building ToyMVPose3D[{size}, {views} view(s)]")
-    pool = mp.get_context("fork").Pool(workers) if workers > 1 else None
-    for out in (map if pool is None else pool.imap)(_build_job, jobs):
-        seqs.append(out)
-        progress.update(len(out[2]))
-    if pool is not None:
-        pool.close()
+    with worker_pool(workers) as pool:
+        for out in (map if pool is None else pool.imap)(_build_job, jobs):
+            seqs.append(out)
+            progress.update(len(out[2]))
     progress.close()
     tk, local_R, P, clouds, sensor_xyz = zip(*seqs)
     split, sid, act, take = zip(*tk)
     clouds = [c for seq in clouds for frame in seq for c in frame]  # (frame, view) order
     sizes = np.array([len(c) for c in clouds], np.int64).reshape(-1, views)  # (frames, views)
-    savez_atomic(path, points=np.round(np.concatenate(clouds) * 1000).astype(np.int16),  # (P, 3) mm
+    write_cache(path, points=np.round(np.concatenate(clouds) * 1000).astype(np.int16),  # (P, 3) mm
                  cloud_sizes=sizes, joints=np.concatenate(P).astype(np.float32),
                  pose=np.concatenate([pose_vector(p, R) for p, R in zip(P, local_R)]),
                  seq_lengths=np.array([len(p) for p in P]), seq_split=np.array([SPLITS.index(s) for s in split]),
@@ -1037,6 +1080,24 @@ def build(size="default", seed=0, views=1, path=None, workers=2):
     print(f"built {len(seqs)} sequences, {len(sizes)} frames, {sizes.mean():.0f} points per frame and view "
           f"in {fmt_time(time.time() - t0)} -> {path}", file=sys.stderr)
     return path
+
+
+def _worker_init():
+    """A pool worker ignores Ctrl-C (the main process alone reports it, in one line, no traceback from every worker)
+    and unwinds on terminate's SIGTERM, so that atomic_output removes the temporary file of a write in flight."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(1))
+
+
+@contextlib.contextmanager
+def worker_pool(workers):
+    """A fork Pool of `workers` `_worker_init` processes, terminated on leaving; None for one worker (the caller
+    then maps in this process)."""
+    if workers <= 1:
+        yield None
+        return
+    with mp.get_context("fork").Pool(workers, initializer=_worker_init) as pool:
+        yield pool
 
 
 def _subsample(clouds, N, seed):
@@ -1083,6 +1144,8 @@ class WindowDataset(torch.utils.data.Dataset):
         if min(seq_lengths) < T:
             raise ValueError(f"{type(self).__name__}: a sequence has {min(seq_lengths)} frames, fewer than T = {T}")
         z = load_cache(fps_cache) if fps_cache else None            # FPS results for this N, saved earlier
+        if fps_cache and z is None:
+            check_cache_folder(os.path.dirname(fps_cache) or ".")  # before GPC and FPS, not after
         if gpc:                                                     # sec:supp_gpc before FPS; masks cached with it
             keep = z["gpc_keep"] if z is not None and "gpc_keep" in z else gpc_masks(clouds)
             clouds = np.split(np.concatenate(clouds)[keep], np.cumsum(
@@ -1093,7 +1156,7 @@ class WindowDataset(torch.utils.data.Dataset):
         else:
             pts, self.n_padded = _subsample(clouds, N, seed)
             if fps_cache:
-                savez_atomic(fps_cache, points=pts, n_padded=self.n_padded, **({"gpc_keep": keep} if gpc else {}))
+                write_cache(fps_cache, points=pts, n_padded=self.n_padded, **({"gpc_keep": keep} if gpc else {}))
         center = pts.mean(1)                                        # (F, 3)
         self._points = torch.from_numpy(pts - center[:, None])      # (F, N, 3)
         self._center = torch.from_numpy(center)
@@ -1140,6 +1203,11 @@ class WindowDataset(torch.utils.data.Dataset):
         return self._clouds[int(self._start[k]) + f]
 
 
+def cache_path(root, size, seed, views):
+    """The cache file of a set; its FPS results lie beside it (the same name + _SPLIT_N..._fps.npz)."""
+    return os.path.join(root, f"toymvpose3d_{size}_seed{seed}_views{views}_v{VERSION}.npz")
+
+
 class ToyMVPose3D(WindowDataset):
     """A miniature MVPose3D (sec:dataset), built on first use into `root` and cached. split: "train" (subjects
     1-40, the seen families, random sensors), "val" (41-42, the seen families, sensor 0), "test" (43-46, every
@@ -1158,10 +1226,10 @@ class ToyMVPose3D(WindowDataset):
             raise ValueError(f"size must be one of {tuple(SIZES)}, got {size!r}")
         if not (isinstance(views, int) and 1 <= views <= 4):
             raise ValueError(f"views must be an int in 1..4, got {views!r}")
-        path = os.path.join(root, f"toymvpose3d_{size}_seed{seed}_views{views}_v{VERSION}.npz")
+        path = cache_path(root, size, seed, views)
         z = load_cache(path)                                        # None: missing or damaged
         if z is None:
-            os.makedirs(root, exist_ok=True)
+            check_cache_folder(root)                                # before the build, not after it
             z = load_cache(build(size, seed, views, path, workers))
         keep = np.flatnonzero(z["seq_split"] == SPLITS.index(split))
         fstart = np.r_[0, np.cumsum(z["seq_lengths"])]
@@ -1217,6 +1285,7 @@ class NpzSequences(WindowDataset):
         seq, R = get("sequence_ids", ("F",), "iu"), get("rotations", ("F", "J", 3, 3), "f", optional=True)
         subj, act = get("subjects", ("F",), "iu", optional=True), get("actions", ("F",), "US", optional=True)
         starts, lengths = _npz_sequences(path, parents, joints, points, sizes, seq, T)
+        check_extent(path, points, sizes)
         if R is not None:
             check_rotations(path, R)
         else:
@@ -1277,6 +1346,31 @@ def _npz_sequences(path, parents, joints, points, sizes, seq, T):
     return starts, lengths
 
 
+def flat_frames(points, sizes, tol=1e-6):
+    """The frames whose cloud has no extent (all its points within tol metres of one another along every axis: one
+    point, or copies of one), given points (P, 3) and cloud_sizes (F,) >= 1: nothing a model can read a body from."""
+    starts = np.r_[0, np.cumsum(sizes)[:-1]]
+    extent = np.maximum.reduceat(points, starts).astype(np.float64) - np.minimum.reduceat(points, starts)
+    return np.flatnonzero(extent.max(1) <= tol)
+
+
+def frame_list(frames, most=5):
+    """Frame indices in words: "frame 3", "frames 0, 1, 2 (3 of them)", "frames 0, 1, 2, 3, 4, ... (12 of them)"."""
+    if len(frames) == 1:
+        return f"frame {frames[0]}"
+    more = ", ..." if len(frames) > most else ""
+    return f"frames {', '.join(map(str, frames[:most]))}{more} ({len(frames)} of them)"
+
+
+def check_extent(path, points, sizes):
+    """ValueError naming the frames of the file `path` whose cloud has no extent (e.g. clouds all zero)."""
+    flat = flat_frames(points, sizes)
+    if len(flat):
+        raise ValueError(f"{path}: the cloud{'s' * (len(flat) > 1)} of {frame_list(flat.tolist())} "
+                         f"{'have' if len(flat) > 1 else 'has'} no extent (all its points equal), expected points on "
+                         f"a body; fix or leave out these frames")
+
+
 @functools.lru_cache(maxsize=8)  # read-only; sample.py --tables and the tests load each set once per process
 def make_dataset(spec, split, T, N, size="default", views=1, root="data_cache", gpc=False):
     """--dataset toy -> ToyMVPose3D(split): "train", "val" (chooses best.pt), "test" or "novel_sensor".
@@ -1303,7 +1397,7 @@ def make_dataset(spec, split, T, N, size="default", views=1, root="data_cache", 
 # model file), so `trans` is taken as the pelvis position; each clip is moved so that its mean position is the
 # studio's centre and its lowest body point over the clip touches the floor. Hands: a 72-column file (SMPL) gives
 # all 24 joints; a longer one (SMPL-H 156, SMPL-X 165) gives the 22 body joints, and the two hand joints keep
-# their rest rotation (finger parameters are ignored).
+# their rest rotation (finger parameters are ignored); any other width is refused (read_amass_arrays).
 
 C_SMPL = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])
 
@@ -1322,18 +1416,47 @@ def _quat_to_matrix(q):
                      2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1).reshape(q.shape[:-1] + (3, 3))
 
 
+AMASS_WIDTHS = {72: "SMPL", 156: "SMPL-H", 165: "SMPL-X"}          # columns of `poses`: 3 per joint
+AMASS_LAYOUT = {"poses": "(F, 72) SMPL, (F, 156) SMPL-H or (F, 165) SMPL-X axis-angles",
+                "trans": "(F, 3) pelvis positions in metres", "mocap_framerate": "one number in [1, 1000] fps"}
+
+
+def read_amass_arrays(path):
+    """poses (F, W), trans (F, 3) and the framerate of an AMASS-layout file, checked before anything renders:
+    ValueError with one line that names the file, the key and what was expected."""
+    z = read_npz(path, keys=AMASS_LAYOUT)
+    for key, want in AMASS_LAYOUT.items():
+        if key not in z:
+            raise ValueError(f"{path}: missing key {key!r}, expected {key} {want} (AMASS layout)")
+        if z[key].dtype.kind not in "fiu":
+            raise ValueError(f"{path}: {key!r} has dtype {z[key].dtype}, expected {want}")
+    poses, trans, rate = z["poses"].astype(np.float64), z["trans"].astype(np.float64), z["mocap_framerate"]
+    if poses.ndim != 2 or poses.shape[1] not in AMASS_WIDTHS:
+        raise ValueError(f"{path}: 'poses' has shape {poses.shape}, expected {AMASS_LAYOUT['poses']}")
+    if trans.shape != (len(poses), 3):
+        raise ValueError(f"{path}: 'trans' has shape {trans.shape}, expected (F, 3) with F = {len(poses)} from 'poses'")
+    if rate.size != 1 or not 1 <= float(rate.flat[0]) <= 1000:     # NaN fails the comparison too
+        got = f"has shape {rate.shape}" if rate.size != 1 else f"is {float(rate.flat[0]):g}"
+        raise ValueError(f"{path}: 'mocap_framerate' {got}, expected {AMASS_LAYOUT['mocap_framerate']}")
+    rate = float(rate.flat[0])
+    if (len(poses) - 1) / rate < 1 / FPS_HZ - 1e-9:
+        raise ValueError(f"{path}: 'poses' has {len(poses)} frame{'s' * (len(poses) != 1)} at {rate:g} fps, expected a "
+                         f"clip of at least two frames at {FPS_HZ} fps ({1 / FPS_HZ:.3f} s)")
+    for key, x in (("poses", poses), ("trans", trans)):
+        bad = np.flatnonzero(~np.isfinite(x).all(1))
+        if len(bad):
+            raise ValueError(f"{path}: {key!r} has NaN or inf at {frame_list(bad.tolist())}, expected finite "
+                             f"{AMASS_LAYOUT[key]}")
+    if np.abs(trans).max() > 100:
+        raise ValueError(f"{path}: 'trans' reaches {np.abs(trans).max():g}, expected {AMASS_LAYOUT['trans']} "
+                         f"(millimetres?)")
+    return poses, trans, rate
+
+
 def read_amass(path, fps=FPS_HZ):
     """An AMASS-layout file -> (local_R (F, J, 3, 3) in our frame, root (F, 3)) at `fps`, resampled by
     normalised quaternion interpolation between the two nearest captured frames (and linear for `trans`)."""
-    with np.load(path, allow_pickle=False) as z:
-        missing = [k for k in ("poses", "trans", "mocap_framerate") if k not in z]
-        if missing:
-            raise ValueError(f"{path}: missing {missing}; an AMASS file has poses (F, >=72), trans (F, 3), "
-                             f"mocap_framerate")
-        poses, trans, rate = np.asarray(z["poses"], float), np.asarray(z["trans"], float), float(z["mocap_framerate"])
-    if poses.ndim != 2 or poses.shape[1] < 72 or trans.shape != (len(poses), 3) or len(poses) < 2 or rate <= 0:
-        raise ValueError(f"{path}: expected poses (F, >=72), trans (F, 3) with F >= 2 and a positive mocap_framerate, "
-                         f"got {poses.shape}, {trans.shape}, {rate}")
+    poses, trans, rate = read_amass_arrays(path)
     aa = np.zeros((len(poses), J, 3))
     n = J if poses.shape[1] == 72 else 22                           # SMPL-H / SMPL-X: body joints only
     aa[:, :n] = poses[:, :3 * n].reshape(-1, n, 3)
@@ -1350,44 +1473,55 @@ def read_amass(path, fps=FPS_HZ):
     return R, root
 
 
+def _render_clip(path, local_R, root, rng, views, fixed_sensor, progress):
+    """One file of render_amass: a training body drawn by rng, the clip moved to the studio's centre and onto the
+    floor, seen by its sensors. -> (a cloud (n, 3) per frame, joints (F, J, 3), the subject's id). ValueError
+    for a clip with frames that no sensor sees (their clouds would be empty)."""
+    root[:, :2] -= root[:, :2].mean(0)
+    subject = make_subject(int(rng.choice(TRAIN_SUBJECTS)))
+    P, G = forward_kinematics(local_R, root, subject["offsets"], return_global=True)
+    lo, _ = _standing(subject["offsets"], subject["radii"], subject["scale"], local_R)
+    shift = -(root[:, 2] + lo).min()                                # the clip's lowest point touches the floor
+    root[:, 2] += shift
+    P[..., 2] += shift
+    ends = capsule_ends(P, G, subject["scale"])
+    body = body_points(ends, subject["radii"])
+    sensors = take_sensors(rng, body, views, "fixed" if fixed_sensor else "train")
+    if not all(in_view(s, body) for s, _ in sensors):
+        progress.write(f"warning: {path}: the body leaves a sensor's view in part of the clip")
+    clouds = [np.concatenate(per) for per in render_take(ends, subject["radii"], sensors, rng)]
+    unseen = [f for f, c in enumerate(clouds) if len(c) == 0 or len(flat_frames(c, [len(c)]))]
+    if unseen:
+        raise ValueError(f"{path}: no sensor sees the body in {frame_list(unseen)} of the clip at {FPS_HZ} fps; "
+                         f"trim the clip" + (" or leave out --fixed-sensor" if fixed_sensor else ""))
+    return clouds, P, subject["sid"]
+
+
 def render_amass(paths, out, views=1, seed=0, fixed_sensor=False):
     """--render-amass: each file one sequence, performed by a training body (drawn per file) and seen by `views`
-    random training sensors (or the fixed sensors 0..views-1), written in NPZ_LAYOUT to `out`."""
+    random training sensors (or the fixed sensors 0..views-1), written in NPZ_LAYOUT to `out`. Every file is read
+    and checked before the first renders; nothing is written unless all render."""
+    clips = [read_amass(path) for path in paths]
     rng = np.random.default_rng(seed)
     cols = {k: [] for k in ("points", "sizes", "joints", "rotations", "seq", "subjects", "actions")}
     t0, done, progress = time.time(), 0, Progress(len(paths), "rendering", unit="files")
-    for k, path in enumerate(paths):
-        local_R, root = read_amass(path)
-        root[:, :2] -= root[:, :2].mean(0)
-        subject = make_subject(int(rng.choice(TRAIN_SUBJECTS)))
-        P, G = forward_kinematics(local_R, root, subject["offsets"], return_global=True)
-        lo, _ = _standing(subject["offsets"], subject["radii"], subject["scale"], local_R)
-        shift = -(root[:, 2] + lo).min()                            # the clip's lowest point touches the floor
-        root[:, 2] += shift
-        P[..., 2] += shift
-        ends = capsule_ends(P, G, subject["scale"])
-        body = body_points(ends, subject["radii"])
-        sensors = take_sensors(rng, body, views, "fixed" if fixed_sensor else "train")
-        if not all(in_view(s, body) for s, _ in sensors):
-            progress.write(f"warning: {path}: the body leaves a sensor's view in part of the clip")
-        clouds = render_take(ends, subject["radii"], sensors, rng)
-        for f, per in enumerate(clouds):
-            cloud = np.concatenate(per)
-            if len(cloud) == 0:                                     # a frame no sensor saw: one point at the pelvis
-                cloud = P[f, :1].astype(np.float32)
-            cols["points"].append(cloud), cols["sizes"].append(len(cloud))
+    for k, (path, (local_R, root)) in enumerate(zip(paths, clips)):
+        clouds, P, sid = _render_clip(path, local_R, root, rng, views, fixed_sensor, progress)
+        cols["points"] += clouds
+        cols["sizes"] += [len(c) for c in clouds]
         F = len(P)
         cols["joints"].append(P), cols["rotations"].append(local_R), cols["seq"].append(np.full(F, k))
-        cols["subjects"].append(np.full(F, subject["sid"]))
+        cols["subjects"].append(np.full(F, sid))
         cols["actions"].append(np.full(F, os.path.splitext(os.path.basename(path))[0]))
         done += F
         progress.update(info=f"{done} frames, {done / (time.time() - t0):.0f} frames/s")
     progress.close(f"{done} frames, {done / (time.time() - t0):.0f} frames/s")
-    savez_atomic(out, points=np.concatenate(cols["points"]).astype(np.float32), cloud_sizes=np.array(cols["sizes"]),
-                 joints=np.concatenate(cols["joints"]).astype(np.float32),
-                 rotations=np.concatenate(cols["rotations"]).astype(np.float32), parents=np.array(PARENTS),
-                 sequence_ids=np.concatenate(cols["seq"]), subjects=np.concatenate(cols["subjects"]),
-                 actions=np.concatenate(cols["actions"]))
+    with reported_write(out):
+        savez_atomic(out, points=np.concatenate(cols["points"]).astype(np.float32), cloud_sizes=np.array(cols["sizes"]),
+                     joints=np.concatenate(cols["joints"]).astype(np.float32),
+                     rotations=np.concatenate(cols["rotations"]).astype(np.float32), parents=np.array(PARENTS),
+                     sequence_ids=np.concatenate(cols["seq"]), subjects=np.concatenate(cols["subjects"]),
+                     actions=np.concatenate(cols["actions"]))
     print(f"wrote {out}: {len(paths)} sequences, {done} frames at {FPS_HZ} fps", file=sys.stderr)
     return out
 
@@ -1396,8 +1530,9 @@ def render_amass(paths, out, views=1, seed=0, fixed_sensor=False):
 # plots
 
 def savefig_atomic(fig, path, dpi):
-    """fig.savefig through atomic_output, in the format of path's extension (PNG without one)."""
-    with atomic_output(path) as tmp:
+    """fig.savefig through atomic_output, in the format of path's extension (PNG without one); a failed write is
+    one WriteError line."""
+    with reported_write(path), atomic_output(path) as tmp:
         fig.savefig(tmp, dpi=dpi, format=os.path.splitext(path)[1][1:].lower() or "png")
 
 
@@ -1465,7 +1600,7 @@ def save_side_by_side_gif(path, points_seq, preds, gt_seq, parents, fps=10):
             _draw_frame(ax, points_seq[f], pred[f], None if gt_seq is None else gt_seq[f], parents,
                         f"{name}, frame {f}" if name else f"frame {f}")
 
-    with atomic_output(path) as tmp:                               # Pillow goes by the extension, which tmp keeps
+    with reported_write(path), atomic_output(path) as tmp:         # Pillow goes by the extension, which tmp keeps
         FuncAnimation(fig, draw, frames=len(points_seq)).save(tmp, writer=PillowWriter(fps=fps))
     plt.close(fig)
 
@@ -1565,35 +1700,72 @@ def build_parser():
                     "mocap_framerate), one sequence each, rendered by the toy's bodies and sensors")
     ap.add_argument("--out", metavar="OUT.npz", help="--render-amass: the output, in the layout of NpzSequences")
     ap.add_argument("--fixed-sensor", action="store_true", help="--render-amass: the fixed sensors, not random ones")
+    ap.add_argument("--overwrite", action="store_true", help="replace an existing --out or --show file (without it, "
+                    "an existing one is kept and the command refused)")
     ap.add_argument("--gpc-check", type=POSITIVE, metavar="FRAMES", help="measure GPC (sec:supp_gpc) on "
                     "FRAMES noisy frames: the chamfer distance to the body surface before and after")
     return ap
 
 
+def check_args(ap, args):
+    """Flags that do not apply, and outputs that cannot or must not be written (an existing file without
+    --overwrite, an input, one named twice): one line, exit code 2, before any work."""
+    if args.render_amass and not args.out:
+        ap.error("--render-amass needs --out OUT.npz")
+    for flag, on in (("--out", args.out), ("--fixed-sensor", args.fixed_sensor)):
+        if on and not args.render_amass:
+            ap.error(f"{flag} applies to --render-amass IN.npz ...; give it or leave {flag} out")
+    inputs = [("--render-amass", path) for path in args.render_amass or ()]
+    outputs = [(flag, path) for flag, path in (("--out", args.out), ("--show", args.show)) if path]
+    problem = same_outputs(outputs) or next(filter(None, (output_problem(path, flag, inputs, args.overwrite)
+                                                          for flag, path in outputs)), None)
+    if problem:
+        ap.error(problem)
+
+
 def main(argv=None):
+    """The command line; a bad input file is one line and exit code 2, a failed write exit code 1, Ctrl-C a line
+    of what was saved and exit code 130."""
     ap = build_parser()
     args = ap.parse_args(argv)
-    if args.gpc_check:
-        gpc_check(args.gpc_check, seed=args.seed)
+    check_args(ap, args)
     if not (args.build or args.show or args.render_amass or args.gpc_check):
         ap.print_help()
-    if args.render_amass:
-        if not args.out:
-            ap.error("--render-amass needs --out OUT.npz")
-        try:
+    start = len(WRITTEN)
+    try:
+        if args.gpc_check:
+            gpc_check(args.gpc_check, seed=args.seed)
+        if args.render_amass:
             render_amass(args.render_amass, args.out, args.views, args.seed, args.fixed_sensor)
-        except (OSError, ValueError) as e:
-            raise SystemExit(f"error: {e}")
-    if args.show:
-        show(args.show)
-    if args.build:
-        t0 = time.time()
-        jobs = [(split, "full" if args.full else args.size, args.views, args.seed, args.root) for split in SPLITS]
-        print(_load_split(jobs[1:2]), file=sys.stderr)             # val, the smallest, builds the cache
-        with mp.get_context("fork").Pool(2) as pool:                # the others' FPS on both cores
-            for line in pool.imap(_load_split, [jobs[:1], jobs[2:]]):
-                print(line, file=sys.stderr)
-        print(f"done in {fmt_time(time.time() - t0)}", file=sys.stderr)
+        if args.show:
+            show(args.show)
+        if args.build:
+            build_all(args)
+    except KeyboardInterrupt:
+        interrupted(cache_summary(args.root, "full" if args.full else args.size, args.seed, args.views)
+                    if args.build else written_since(start))
+    except ValueError as e:                                         # one line each (read_npz, read_amass, caches)
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(1 if isinstance(e, WriteError) else 2)
+
+
+def build_all(args):
+    """--build: every split of the set, so that train.py and sample.py find its cache and FPS results."""
+    t0 = time.time()
+    jobs = [(split, "full" if args.full else args.size, args.views, args.seed, args.root) for split in SPLITS]
+    print(_load_split(jobs[1:2]), file=sys.stderr)                 # val, the smallest, builds the cache
+    with worker_pool(2) as pool:                                    # the others' FPS on both cores
+        for line in pool.imap(_load_split, [jobs[:1], jobs[2:]]):
+            print(line, file=sys.stderr)
+    print(f"done in {fmt_time(time.time() - t0)}", file=sys.stderr)
+
+
+def cache_summary(root, size, seed, views):
+    """What the cache folder holds of a set, in words (what a Ctrl-C in --build leaves: whole files only)."""
+    prefix = os.path.basename(cache_path(root, size, seed, views))[:-4]
+    held = os.listdir(root) if os.path.isdir(root) else []
+    names = sorted(n for n in held if n.startswith(prefix) and ".tmp" not in n)
+    return f"{root} holds {', '.join(names)} (complete files; --build makes the rest)" if names else "nothing written"
 
 
 def _load_split(jobs):
@@ -1697,20 +1869,69 @@ class Progress:
         self._show(f" in {fmt_time(dt)}, {rate}", info, final=True)
 
 
+WRITTEN = []  # the paths atomic_output has written in this process, in order (what a Ctrl-C reports as saved)
+
+
 @contextlib.contextmanager
 def atomic_output(path):
     """A temporary path beside `path`, moved onto it (os.replace) when the block succeeds and removed when it fails
     (KeyboardInterrupt too): a crash never leaves a torn file at path. The name holds the process id, so two runs
     writing one path do not share it, and keeps path's extension, for writers that go by it (Pillow, matplotlib)."""
-    base, ext = os.path.splitext(path)
+    base, ext = os.path.splitext(str(path))
     tmp = f"{base}.{os.getpid()}.tmp{ext}"
     try:
         yield tmp
         os.replace(tmp, path)
     except BaseException:
-        with contextlib.suppress(FileNotFoundError):
+        with contextlib.suppress(OSError):
             os.remove(tmp)
         raise
+    WRITTEN.append(str(path))
+
+
+def output_problem(path, flag, inputs=(), overwrite=False):
+    """Why `path` cannot be the output of `flag`, or None: a folder, one of the inputs (flag, path) pairs (compared
+    by realpath), an existing file without --overwrite, a folder that is missing or not writable. Checked before
+    any long work, so that a bad output is one line and nothing is lost."""
+    if os.path.isdir(path):
+        return f"{flag} {path} is a directory, expected a file name"
+    for in_flag, in_path in inputs:
+        if os.path.realpath(in_path) == os.path.realpath(path):
+            return f"{flag} {path} is also an input ({in_flag} {in_path}); choose another name"
+    if os.path.exists(path) and not overwrite:
+        return f"{flag} {path} exists; give --overwrite to replace it"
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        return f"{flag} {path}: the folder {folder} does not exist"
+    try:
+        probe_dir(folder)
+    except OSError as e:
+        return f"{flag} {path}: cannot write in {folder} ({e.strerror or e})"
+    return None
+
+
+def same_outputs(outputs):
+    """The first two (flag, path) pairs of outputs that name one file ("--plot and --gif name one file x"), or None."""
+    seen = {}
+    for flag, path in outputs:
+        real = os.path.realpath(path)
+        if real in seen:
+            return f"{seen[real]} and {flag} name one file, {path}; give each its own"
+        seen[real] = flag
+    return None
+
+
+def interrupted(saved):
+    """Ctrl-C in a CLI: one line, "interrupted: " + what was saved (every output is atomic: nothing is half written),
+    and exit code 130, as a shell gives a process stopped by SIGINT."""
+    sys.stderr.write(("\n" if sys.stderr.isatty() else "") + f"interrupted: {saved}\n")
+    raise SystemExit(130)
+
+
+def written_since(start, none="nothing written"):
+    """What atomic_output wrote since len(WRITTEN) was `start`, in words, for `interrupted`."""
+    paths = list(dict.fromkeys(WRITTEN[start:]))
+    return f"wrote {', '.join(paths)}; nothing else written" if paths else none
 
 
 def resolve_device(name):

@@ -126,6 +126,8 @@ def value_range(f):
 def field_error(f, x):
     """One line if x is not an allowed value of config field f (its metadata's range or choices), else None."""
     m = f.metadata
+    if isinstance(f.default, bool) and not isinstance(x, bool):
+        return f"{f.name} must be True or False, got {x!r}"
     if m.get("choices") and x not in m["choices"]:
         return f"{f.name} must be one of {', '.join(map(repr, m['choices']))}, got {x!r}"
     if m.get("lo") is None:
@@ -165,8 +167,9 @@ def farthest_point_sample(points, n):
 
 
 def square_distance(a, b):
-    """Pairwise squared distances, exact (no |a|^2 + |b|^2 - 2ab cancellation): a (B, G, 3), b (B, N, 3) -> (B, G, N)."""
-    return (a[:, :, None] - b[:, None]).square().sum(-1)
+    """Pairwise squared distances, exact (no |a|^2 + |b|^2 - 2ab cancellation): a (B, G, 3), b (B, N, 3) -> (B, G, N).
+    Summed coordinate by coordinate: a sum over the last dim of a (B, G, N, 3) difference is 3x slower on the CPU."""
+    return sum((a[:, :, None, c] - b[:, None, :, c]) ** 2 for c in range(a.shape[-1]))
 
 
 def knn(query, points, k):
@@ -246,11 +249,16 @@ class AttnBlock(nn.Module):
         self.f_q, self.f_k, self.proj = nn.Linear(d, d), nn.Linear(d_ctx or d, d), nn.Linear(d, d)
         self.mlp = mlp(d, 2 * d, d)
 
-    def forward(self, x, ctx=None):                                       # x (B, L, d), ctx (B, S, d_ctx)
+    def keys(self, c):
+        """K = V = f^K(LN(c)) in heads: c (..., S, d_ctx) -> (..., heads, S, d/heads)."""
+        return self.f_k(self.ln_c(c)).unflatten(-1, (self.n_head, -1)).transpose(-3, -2)
+
+    def forward(self, x, k=None):                                         # x (B, L, d)
+        """k: `keys` of the context (MHCA), computed once for all the queries that share it; None: MHSA."""
         B, L, d = x.shape
         h = self.ln_q(x)
         q = self.f_q(h).view(B, L, self.n_head, -1).transpose(1, 2)        # (B, heads, L, d/heads)
-        k = self.f_k(self.ln_c(h if ctx is None else ctx)).view(B, -1, self.n_head, d // self.n_head).transpose(1, 2)
+        k = self.keys(h) if k is None else k                               # (B, heads, S, d/heads)
         a = F.scaled_dot_product_attention(q, k, k)                        # K = V: Softmax(QK^T / sqrt(d_k)) V
         x = x + self.proj(a.transpose(1, 2).reshape(B, L, d))
         return x + self.mlp(self.ln_2(x))
@@ -388,15 +396,17 @@ class Denoiser(nn.Module):
         self.f_w = nn.Sequential(nn.LayerNorm(d), mlp(d, d, d_x))
 
     def keys(self, ctx):
-        """K = V's input f^K(context) + the per-joint positions, (..., J, d): it depends on the context alone, so
-        a sampling chain computes it once per context (eq:coordinate_attn_qkv, eq:rotation_attn_qkv)."""
-        return self.f_k(ctx) + self.pos
+        """K = V = f^K(context) + the per-joint positions, each block's (`AttnBlock.keys`): ctx (..., J, d_ctx) ->
+        a list of (..., heads, J, d/heads). They depend on the context alone, so a sampling chain computes them
+        once per context (eq:coordinate_attn_qkv, eq:rotation_attn_qkv)."""
+        c = self.f_k(ctx) + self.pos
+        return [block.keys(c) for block in self.blocks]
 
     def forward(self, x_noisy, k, e):                                   # (B, J, d_x), (B, J, d), (B, J, 6)
         """x_noisy, k = keys(context), e = [e_i; e_J] -> the prediction (B, J, d_x)."""
         h = self.f_q(torch.cat([x_noisy, e], -1)) + self.pos             # Q's input (B, J, d)
-        for block in self.blocks:
-            h = block(h, k)
+        for block, k_b in zip(self.blocks, k):
+            h = block(h, k_b)
         return x_noisy + self.f_w(h) if self.residual else self.f_w(h)
 
 
@@ -544,10 +554,10 @@ class Point2Pose(nn.Module):
         if B == 0 or not 2 <= T <= cfg.T or N < max(cfg.M, cfg.G):
             raise ValueError(f"points must be (B, T, N, 3) with B >= 1, 2 <= T <= {cfg.T} (the training T) and "
                              f"N >= max(M, G) = {max(cfg.M, cfg.G)}, got {tuple(points.shape)}")
-        for name, x, shape in (("history", history, (B, T - 1, cfg.J, 9)), ("target", target, (B, cfg.J, 9))):
+        for name, x, shape, dims in (("history", history, (B, T - 1, cfg.J, 9), "B, T-1, J, 9"),
+                                     ("target", target, (B, cfg.J, 9), "B, J, 9")):
             if x is not None and tuple(x.shape) != shape:
-                raise ValueError(f"{name} must be {shape} ({'B, T-1, J, 9' if name == 'history' else 'B, J, 9'}), "
-                                 f"got {tuple(x.shape)}")
+                raise ValueError(f"{name} must be {shape} ({dims}), got {tuple(x.shape)}")
         for name, x in named:
             if check_finite and not torch.isfinite(x.to(dtype)).all():
                 what = "NaN or inf values" if not torch.isfinite(x).all() else f"values beyond the range of {dtype}"
@@ -571,18 +581,15 @@ class Point2Pose(nn.Module):
         r_pred = self.denoiser_R(x_noisy[..., 3:], self.denoiser_R.keys(torch.cat([j_pred, f_px], -1)), e)
         return torch.cat([j_pred, r_pred], -1)
 
-    def factors(self):
-        """The factorized perturbation treats J and R apart (subsubsec:method_noise_perturbation)."""
-        return [slice(0, 9)] if self.cfg.joint_denoiser else [slice(0, 3), slice(3, 9)]
-
     def perturb(self, x_gt, i, generator=None):
         """Perturb_DM (eq:diffusion_perturb) or Perturb_OT-CFM of x_gt (B, J, 9) at levels i (B,). For OT-CFM
-        the noise Z_0 is OT-paired with the batch's poses, J and R apart: (Z_0, Z_I) ~ pi(eps, X^gt)."""
+        the noise Z_0 is OT-paired with the batch's poses, J and R apart (subsubsec:method_noise_perturbation's
+        factorized perturbation; one plan for X with ablation (f)): (Z_0, Z_I) ~ pi(eps, X^gt)."""
         eps = torch.randn(x_gt.shape, generator=generator, device=x_gt.device)
         if self.cfg.generative == "dm":
             return dm_perturb(x_gt, self.abar[i].view(-1, 1, 1), eps)
         z0 = torch.randn(x_gt.shape, generator=generator, device=x_gt.device)
-        for g in self.factors():
+        for g in [slice(0, 9)] if self.cfg.joint_denoiser else [slice(0, 3), slice(3, 9)]:
             z0[..., g] = z0[ot_pair(z0[..., g].flatten(1), x_gt[..., g].flatten(1))][..., g]
         return cfm_perturb(z0, x_gt, (i.float() / self.cfg.I).view(-1, 1, 1), self.cfg.sigma, eps)
 
@@ -616,7 +623,7 @@ class Point2Pose(nn.Module):
         cfg, method, steps = self.cfg, method or self.cfg.generative, self.cfg.I if steps is None else steps
         if method not in ("dm", "cfm"):
             raise ValueError(f"method must be 'dm' or 'cfm', got {method!r}")
-        if isinstance(steps, bool) or not isinstance(steps, int) or not 1 <= steps <= cfg.I:
+        if not _int_in(steps, 1, cfg.I):
             raise ValueError(f"steps must be an integer in [1, I={cfg.I}], got {steps!r}")
         inputs, history, _ = self.check_inputs(points, history)
         points, history, Rz = to_heading_frame(cfg, inputs, history)
@@ -630,10 +637,12 @@ class Point2Pose(nn.Module):
             levels = (torch.linspace(cfg.I, 0, steps + 1).round().long().tolist() if method == "dm"
                       else [k * cfg.I / steps for k in range(steps)] + [cfg.I])
             if cfg.joint_denoiser:
-                x = self.denoising_chain(self.denoiser_X, self.denoiser_X.keys(f_px), noise, levels, method)[-1]
-            else:
-                j_preds = self.denoising_chain(self.denoiser_J, self.denoiser_J.keys(f_px), noise[..., :3], levels, method)
-                r_keys = self.denoiser_R.keys(torch.cat([j_preds, f_px.expand(steps, -1, -1, -1)], -1))   # (S, B, J, d)
+                x = self.denoising_chain(self.denoiser_X, [self.denoiser_X.keys(f_px)] * steps, noise, levels, method)[-1]
+            else:                                                         # J's context F_px is every level's
+                j_preds = self.denoising_chain(self.denoiser_J, [self.denoiser_J.keys(f_px)] * steps, noise[..., :3],
+                                               levels, method)
+                r_keys = self.denoiser_R.keys(torch.cat([j_preds, f_px.expand(steps, -1, -1, -1)], -1))   # all levels
+                r_keys = [[k_b[k] for k_b in r_keys] for k in range(steps)]   # [J_pred_k; F_px]'s for level k
                 r_preds = self.denoising_chain(self.denoiser_R, r_keys, noise[..., 3:], levels, method)
                 x = torch.cat([j_preds[-1], r_preds[-1]], -1)
         if not torch.isfinite(x).all():
@@ -643,7 +652,7 @@ class Point2Pose(nn.Module):
 
     def denoising_chain(self, denoiser, keys, noise, levels, method):
         """One loop of alg:algorithm_inference: from x = noise[0], at each level i_k the prediction
-        pred_k = denoiser(x, keys_k, e_{i_k}) (keys (B, J, d) or (S, B, J, d)), then the step to level i_{k+1}.
+        pred_k = denoiser(x, keys[k], e_{i_k}) (keys[k]: `Denoiser.keys` of level k's context), then the step to i_{k+1}.
         DM: ddim_step (eq:dm_inference_perturb_coord, _rotation) with noise[k+1]. OT-CFM "literal": x =
         Perturb_OT-CFM(pred_k, i_{k+1}) (eq:cfm_inference_perturb), fresh eps = noise[2k+1], Z_0 = noise[2k+2] (one
         window's OT plan is that pair); "literal_batch_ot": Z_0 OT-paired with the batch's pred_k (`ot_pair`); "euler":
@@ -651,7 +660,7 @@ class Point2Pose(nn.Module):
         cfg, x, preds, abar = self.cfg, noise[0], [], self.abar.tolist()
         e = embeddings(torch.tensor(levels[:-1], dtype=torch.float32, device=x.device), cfg.J)   # (S, J, 6)
         for k, i in enumerate(levels[:-1]):
-            preds.append(denoiser(x, keys if keys.dim() == 3 else keys[k], e[k].expand(len(x), -1, -1)))
+            preds.append(denoiser(x, keys[k], e[k].expand(len(x), -1, -1)))
             pred, nxt = preds[-1], levels[k + 1]
             if method == "dm":
                 x = ddim_step(x, pred, abar[i], abar[nxt], cfg.eta, noise[k + 1])
@@ -727,13 +736,11 @@ class Movin(nn.Module):
     def __init__(self, cfg):
         super().__init__()
         self.cfg, d, dz, J = cfg, cfg.d_model, cfg.z_dim, cfg.J
-        # feature encoder
         self.sa1 = mlp(6, 64, 128, last_act=True)                         # per point of a ball: [xyz - centre; xyz]
         self.sa2 = mlp(128 + 3, 256, d)                                   # global SA over the G centres
         self.pose_enc = mlp(J * 9, 256, d)                                # X_(t-1) (J, 9) -> one token
         self.pos_t = nn.Parameter(torch.zeros(cfg.T + 1, d))              # positions: T clouds, then the pose
         self.temporal = AttnBlock(d, cfg.n_head)
-        # CVAE: posterior, prior, mixture-of-experts generator
         self.target_enc = mlp(J * 9, 256, d)                              # X_t -> the posterior's input
         self.posterior, self.prior = mlp(3 * d, 256, 2 * dz), mlp(2 * d, 256, 2 * dz)   # q(z | X_t, c), p(z | c)
         self.gate = mlp(dz + 2 * d, 64, cfg.experts)
@@ -834,13 +841,8 @@ def config_to_dict(cfg):
 
 
 def config_from_dict(d):
-    """Rebuild a Point2PoseConfig from a checkpoint's dict; ValueError names the first bad field. Fields of
-    experiments that have left the code are accepted at their 'off' value (how such a file trained)."""
-    names, d = {f.name for f in fields(Point2PoseConfig)}, dict(d)
-    for k, off in (("history_residual", "none"), ("joint_cloud", False), ("history_rollout_k", 0)):
-        v = d.pop(k, off)
-        if v != off:
-            raise ValueError(f"checkpoint trained with {k}={v!r}, which this code no longer has")
+    """Rebuild a Point2PoseConfig from a checkpoint's dict; ValueError names the fields that do not fit."""
+    names = {f.name for f in fields(Point2PoseConfig)}
     unknown, missing = sorted(set(d) - names), sorted(names - set(d))
     if unknown or missing:
         raise ValueError(f"checkpoint from another config: unknown fields {unknown}, missing fields {missing}")
@@ -895,6 +897,11 @@ def load_checkpoint(path, device="cpu"):
 # ----------------------------------------------------------------------------------------------------
 # Streaming: one frame in, one pose out
 
+def _int_in(x, lo, hi=None):
+    """Whether x is an int (not a bool) in [lo, hi] (hi None: no bound)."""
+    return isinstance(x, int) and not isinstance(x, bool) and lo <= x and (hi is None or x <= hi)
+
+
 def sample_cloud(points, N, generator=None):
     """A raw cloud (n, 3), n >= 1, as the model's N points (N, 3): FPS to N (from index 0) when n > N, as it is when
     n = N, and when n < N all n points then N - n drawn with replacement from generator (as data._subsample pads)."""
@@ -914,19 +921,19 @@ class Point2PoseTracker:
 
     def __init__(self, model, method=None, steps=None, generator=None, batch=1, frames=None, n_points=None):
         cfg, self.model, self.generator, self.B, self.steps = model.cfg, model, generator, batch, steps
-        self.movin = isinstance(model, Movin)
-        self.method = method or ("movin" if self.movin else cfg.generative)
-        self.T, self.N = frames or cfg.T, n_points or cfg.N
-        if self.method not in (("movin",) if self.movin else ("dm", "cfm")):
-            raise ValueError(f"method must be 'dm' or 'cfm' (a MOVIN model: None), got {self.method!r}")
-        if not self.movin and (isinstance(steps, bool) or steps is not None and not (isinstance(steps, int) and 1 <= steps <= cfg.I)):
-            raise ValueError(f"steps must be an integer in [1, I={cfg.I}], got {steps!r}")
-        if not 2 <= self.T <= cfg.T:
-            raise ValueError(f"frames must be in [2, T={cfg.T}], got {self.T}")
-        if self.N < max(cfg.G, cfg.M):
-            raise ValueError(f"n_points={self.N} is below the patches' max(G, M) = {max(cfg.G, cfg.M)}")
-        if not isinstance(batch, int) or batch < 1:
-            raise ValueError(f"batch must be an integer >= 1, got {batch!r}")
+        self.movin, own = isinstance(model, Movin), "movin" if isinstance(model, Movin) else cfg.generative
+        self.method, self.T = method or own, cfg.T if frames is None else frames
+        self.N = cfg.N if n_points is None else n_points
+        checks = {f"method must be the model's own, {own!r}, got {self.method!r}": self.method != own,
+                  f"MOVIN samples in one pass: steps must be None, got {steps!r}": self.movin and steps is not None,
+                  f"steps must be an integer in [1, I={cfg.I}], got {steps!r}":
+                      not self.movin and steps is not None and not _int_in(steps, 1, cfg.I),
+                  f"frames must be an integer in [2, T={cfg.T}], got {self.T!r}": not _int_in(self.T, 2, cfg.T),
+                  f"n_points must be an integer >= max(G, M) = {max(cfg.G, cfg.M)}, got {self.N!r}":
+                      not _int_in(self.N, max(cfg.G, cfg.M)),
+                  f"batch must be an integer >= 1, got {batch!r}": not _int_in(batch, 1)}
+        for message in (m for m, bad in checks.items() if bad):
+            raise ValueError(message)
         self.reset()
 
     def reset(self, pose=None):
@@ -954,6 +961,10 @@ class Point2PoseTracker:
                                  f"{tuple(getattr(c, 'shape', ()))} {getattr(c, 'dtype', type(c).__name__)}")
             if not torch.isfinite(c).all():
                 raise ValueError("points contains NaN or inf values")
+            side = float((c.amax(0) - c.amin(0)).max())                    # the cloud's widest side
+            if not 0.01 <= side <= 10:
+                raise ValueError(f"a cloud spans {side:.4g} along its widest axis: the tracker takes clouds in metres "
+                                 f"holding a body ({'millimetres?' if side > 10 else 'no body in it'})")
             out.append(sample_cloud(c.to(p.device, p.dtype), self.N, self.generator))
         P = torch.stack(out)                                              # (b, N, 3)
         centre = P.mean(1)                                                # (b, 3)
@@ -967,7 +978,7 @@ class Point2PoseTracker:
         single = torch.is_tensor(points) and points.dim() == 2
         clouds = [points] if single else list(points)
         idx = torch.arange(self.B) if streams is None else torch.as_tensor(streams, dtype=torch.long).flatten()
-        if len(clouds) != len(idx) or len(idx.unique()) != len(idx) or (len(idx) and (idx.min() < 0 or idx.max() >= self.B)):
+        if not len(idx) or len(clouds) != len(idx) or len(idx.unique()) != len(idx) or not 0 <= idx.min() <= idx.max() < self.B:
             raise ValueError(f"got {len(clouds)} clouds for streams {idx.tolist()} of a tracker of batch {self.B}")
         if self.history is None:                                          # N(0, I), stream by stream
             self.history = window_noise(self.B, T - 1, m.cfg.J, self.generator, next(m.parameters()).device)

@@ -16,7 +16,7 @@ generalisation protocols: seen vs unseen action families, and fixed sensor 0 vs 
     python sample.py --ckpt out/best.pt --baseline-ckpt runs/movin/best.pt --gif seq.gif --plot-drift drift.png
     python sample.py --table ablation runs/abl_*/ --plot-tables assets/  # tab:ablation from finished runs
     python sample.py --table cmp_baselines runs/cfm_s0 runs/cfm_s1 runs/dm_s0 runs/dm_s1 runs/movin_s0
-    python sample.py --bench --threads 1 [--ckpt out/best.pt]            # streaming fps, DM and OT-CFM
+    python sample.py --bench --threads 1 [--ckpt out/best.pt]            # streaming fps (DM and OT-CFM, or the checkpoint's)
 
 --history ar runs every test sequence autoregressively from its first T-1 ground-truth poses (or from
 N(0, I) noise with --init noise) through Point2PoseTracker; the baselines run from the same initial frames,
@@ -27,8 +27,13 @@ checkpoint file) into table K (TABLES). Runs whose configs differ only in their 
 printed as mean (range) over them; rows are labelled by the config fields that differ from the reference row,
 Ours: the row with no ablation switched on whose config is nearest to the cpu preset (or to its run's preset),
 and every other row is a tie with it (the seed ranges overlap), better or worse. A run that cannot be read,
-or whose data or skeleton differs from the others', is one `error: RUN: ...` line and left out (exit 1).
+or whose data or skeleton differs from the others', or that is no row of K (its config differs from Ours in a
+field that K's rows do not compare, ROW_FIELDS), is one `error: RUN: ...` line and left out (exit 1).
 Checkpoints are read with torch.load(weights_only=True) and carry their config and run (data) options.
+
+Outputs are written atomically (a temporary file, then a rename): a crash, a full disk or Ctrl-C (one line of what
+was saved, exit code 130) never leaves a torn file. An existing output is kept unless --overwrite is given, and an
+output that is also an input (a checkpoint, a run, the test data) is refused.
 """
 
 import argparse
@@ -91,6 +96,10 @@ def test_set(args, run, T, N, split="test"):
            run.get("views", 1), args.data_root, run.get("gpc", False) if args.gpc is None else args.gpc)
     if key not in _DATASETS:
         spec, split, T, N, size, views, root, gpc = key
+        paths = {os.path.realpath(p) for p in spec[4:].split(",")} if spec.startswith("npz:") else set()
+        for flag, out in outputs(args):  # the data a checkpoint names, too
+            if os.path.realpath(out) in paths:
+                die(f"{flag} {out} is also an input (the test data, --dataset {spec}); choose another name")
         try:
             _DATASETS[key] = data.make_dataset(spec, split, T, N, size=size, views=views, root=root, gpc=gpc)
         except ValueError as e:
@@ -98,18 +107,35 @@ def test_set(args, run, T, N, split="test"):
     return _DATASETS[key]
 
 
-def check_output(path, flag):
-    """An output file's folder must exist and be writable, and the path must not be a folder: checked before
-    the evaluation runs, not after."""
-    if os.path.isdir(path):
-        die(f"{flag} {path} is a directory, expected a file name")
-    folder = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(folder):
-        die(f"{flag} {path}: the folder {folder} does not exist")
-    try:
-        data.probe_dir(folder)
-    except OSError as e:
-        die(f"{flag} {path}: cannot write in {folder} ({e.strerror or e})")
+def outputs(args):
+    """(flag, path) of every file the flags write: --json, --plot, --gif, --plot-drift, and --plot-tables's
+    DIR/table_K.png for each table K asked."""
+    out = [(f, p) for f, p in (("--json", args.json), ("--plot", args.plot), ("--gif", args.gif),
+                               ("--plot-drift", args.plot_drift)) if p]
+    if args.plot_tables:
+        kinds = ONE_CHECKPOINT if args.tables else list(TABLES) if args.table == "all" else [args.table]
+        out += [("--plot-tables", os.path.join(args.plot_tables, f"table_{k}.png")) for k in kinds]
+    return out
+
+
+def inputs(args):
+    """(flag, path) of the files the flags name to read: the checkpoints, the runs and --dataset's npz files."""
+    ins = [(f, p) for f, p in (("--ckpt", args.ckpt), ("--baseline-ckpt", args.baseline_ckpt)) if p]
+    for run in args.runs:
+        ins += [("RUN", run)] + ([("RUN", os.path.join(run, "best.pt"))] if os.path.isdir(run) else [])
+    if args.dataset and args.dataset.startswith("npz:"):
+        ins += [("--dataset", p) for p in args.dataset[4:].split(",")]
+    return ins
+
+
+def check_outputs(args):
+    """Every output can be written and may be: not a folder, not an input, not an existing file without
+    --overwrite, not named twice, in a writable folder. Checked before the evaluation runs, not after."""
+    out = outputs(args)
+    problem = data.same_outputs(out) or next(filter(None, (data.output_problem(p, f, inputs(args), args.overwrite)
+                                                           for f, p in out)), None)
+    if problem:
+        die(problem)
 
 
 # -----------------------------------------------------------------------------
@@ -435,6 +461,13 @@ TABLES = {
                        [(GT, _gt_rows), (AR, _ar_rows(lambda cfg: cfg.T))], False, False),
 }
 ONE_CHECKPOINT = ("cmp_baselines", "cmp_baselines_ar", "cmp_lack_prior", "cmp_noisy", "cmp_novel_sensor")  # --tables
+# The config fields in which the rows of a table may differ from Ours, the seed aside (MOVIN rows differ from the
+# first MOVIN row in none); a run that differs in another field is no row of that table: its comparison would mix
+# two changes. The tables not named: the seeds of one config.
+PROCESS_FIELDS = ("generative", "schedule", "eta", "sigma", "cfm_sampler")
+ROW_FIELDS = {"cmp_baselines": PROCESS_FIELDS, "cmp_baselines_ar": PROCESS_FIELDS, "t": ("T",), "sparse": ("N", "G", "M"),
+              "ablation": SWITCHES + ("heading_frame",), "supp_ablation": SWITCHES + ("heading_frame",),
+              "additions": tuple(CPU_PRESET) + ("history_self_p",)}
 
 
 def load_runs(paths, args, device):
@@ -603,10 +636,38 @@ def print_seed_table(title, rows):
         print(f"  {r['label']:<{width}}{cell(r['mpjpe']):>24}{cell(r['angular']):>24}{r['mpjpe']['n']:>7}  {r['vs_ours']}")
 
 
+def misfit(kind, groups, ref, k):
+    """The fields ('name=value (Ours: value)') in which row k's config differs from the row it is read against (Ours;
+    a MOVIN row beside Point2Pose: the first MOVIN row) outside ROW_FIELDS[kind]; [] for a row of table kind."""
+    ours, cfg = groups[ref][0].cfg, groups[k][0].cfg
+    base = ours if cfg.model == ours.model else next(g[0].cfg for g in groups if g[0].cfg.model == cfg.model)
+    free, name = (ROW_FIELDS.get(kind, ()), "Ours") if cfg.model == ours.model else ((), "the first MOVIN row")
+    return [f"{f.name}={getattr(cfg, f.name)!r} ({name}: {getattr(base, f.name)!r})" for f in dataclasses.fields(cfg)
+            if f.name not in free and getattr(cfg, f.name) != getattr(base, f.name)]
+
+
+def drop_misfits(kind, groups, ref, strict):
+    """The rows of table kind without those that are none of its rows (`misfit`), and Ours' index among them; each run
+    left out is one `error: RUN: ...` line (strict: the one table asked), else one note for the table.
+    -> (rows, Ours' index, the number of runs refused)."""
+    bad = {k: fields for k in range(len(groups)) if (fields := misfit(kind, groups, ref, k))}
+    rows = f"whose rows differ from Ours ({groups[ref][0].path}) in " + (
+        f"{', '.join(ROW_FIELDS[kind])} only" if kind in ROW_FIELDS else "nothing but the seed")
+    for k, fields in bad.items():
+        for ev in groups[k] if strict else ():
+            print(f"error: {ev.path}: not a row of {kind}, {rows}: {', '.join(fields)}", file=sys.stderr)
+    if bad and not strict:
+        print(f"note: {kind} leaves out {' '.join(ev.path for k in bad for ev in groups[k])}, not rows of {kind}, "
+              f"{rows}", file=sys.stderr)
+    keep = [k for k in range(len(groups)) if k not in bad]
+    return [groups[k] for k in keep], keep.index(ref), sum(len(groups[k]) for k in bad) if strict else 0
+
+
 def table_layout(kinds, evs, ref_ev=None):
-    """{kind: (rows as lists of runs, index of Ours)} for the tables that have rows; MOVIN runs join only the
-    tables with a MOVIN row. ref_ev: the run of Ours (default: `reference`)."""
-    layout = {}
+    """{kind: (rows as lists of runs, index of Ours)} for the tables that have rows, and the number of runs refused;
+    MOVIN runs join only the tables with a MOVIN row, and a run joins only the tables it is a row of (`misfit`).
+    ref_ev: the run of Ours (default: `reference`)."""
+    layout, refused = {}, 0
     for kind in kinds:
         members = [ev for ev in evs if TABLES[kind].movin or ev.cfg.model != "movin"]
         if len(kinds) == 1 and len(members) < len(evs):
@@ -614,15 +675,16 @@ def table_layout(kinds, evs, ref_ev=None):
                   file=sys.stderr)
         if members:
             groups = group_runs(members)
-            layout[kind] = (groups, next(k for k, g in enumerate(groups) if ref_ev in g) if ref_ev in members
-                            else reference(groups))
-    return layout
+            ref = next(k for k, g in enumerate(groups) if ref_ev in g) if ref_ev in members else reference(groups)
+            groups, ref, n = drop_misfits(kind, groups, ref, strict=len(kinds) == 1)
+            layout[kind], refused = (groups, ref), refused + n
+    return layout, refused
 
 
 def tables(kinds, evs, args, ref_ev=None):
     """Evaluate every run under every protocol that the tables `kinds` need (each once), then print and return
-    the tables {kind: table}."""
-    layout = table_layout(kinds, evs, ref_ev)
+    the tables {kind: table} and the number of runs refused as rows (`table_layout`)."""
+    layout, refused = table_layout(kinds, evs, ref_ev)
     if not layout:
         fail(f"no run can be a row of {', '.join(kinds)} (MOVIN runs join cmp_baselines and cmp_baselines_ar only)")
     todo = list(dict.fromkeys((ev, p) for kind, (groups, _) in layout.items()
@@ -634,7 +696,7 @@ def tables(kinds, evs, args, ref_ev=None):
         out[kind] = make_table(kind, groups, ref, args)
         for s in out[kind]["sections"]:
             print_seed_table(out[kind]["title"] + (f", {s['title']}" if s["title"] else ""), s["rows"])
-    return out
+    return out, refused
 
 
 def plot_tables(folder, report):
@@ -645,8 +707,8 @@ def plot_tables(folder, report):
         path = os.path.join(folder, f"table_{k}.png")
         try:
             data.save_table_bars(path, t["title"], panels)
-        except OSError as e:
-            fail(f"could not write {path}: {e.strerror or e}")
+        except data.WriteError as e:
+            fail(str(e))
         print(f"saved {path}")
 
 
@@ -687,7 +749,7 @@ def bench(model, ds, frames, device, batch=64):
           f"{min(map(len, raw))}-{max(map(len, raw))} points, after {warm} warm-up), device {device}, "
           f"{torch.get_num_threads()} threads")
     out = {}
-    for method in ("movin",) if cfg.model == "movin" else ("dm", "cfm"):
+    for method in ("movin",) if cfg.model == "movin" else (cfg.generative,):
         t_all = sum(bench_stream(model, method, raw, pose, warm, device))
         P = torch.randn(batch, T, N, 3, generator=g, device=device) * 0.3
         X = pose[:T - 1].expand(batch, -1, -1, -1).contiguous()
@@ -766,8 +828,8 @@ def plot_drift(ev, baseline, args):
     try:
         data.save_drift_png(args.plot_drift, curves, f"rollouts on the test split (own predictions as history, init "
                             f"{args.init}):\nmean and interquartile range over the sequences")
-    except OSError as e:
-        fail(f"could not write --plot-drift {args.plot_drift}: {e.strerror or e}")
+    except data.WriteError as e:
+        fail(str(e))
     print(f"saved {args.plot_drift}")
     return {k: dict(zip(("t", "mean", "q25", "q75"), (c.tolist() for c in v))) for k, v in curves.items()}
 
@@ -831,6 +893,8 @@ def _output_flags(p):
     p.add_argument("--plot-drift", metavar="PNG", help="rollout (--history ar) MPJPE against frame index, mean and "
                    "interquartile band over the test sequences: the model, --baseline-ckpt, repeat last, constant velocity")
     p.add_argument("--json", metavar="PATH", help="all numbers, machine-readable")
+    p.add_argument("--overwrite", action="store_true", help="replace existing --json, --plot, --gif, --plot-drift or "
+                   "--plot-tables files (without it, an existing output is kept and the command refused)")
     p.add_argument("--bench", action="store_true", help="streaming inference fps (B=1) and batched throughput, DM and OT-CFM "
                    "(an untrained cpu-preset model without --ckpt)")
     p.add_argument("--bench-frames", type=data.POSITIVE, default=30, help="streamed frames in --bench (default: 30)")
@@ -847,9 +911,6 @@ def build_parser():
 
 def check_flags(args):
     """Flags that cannot work together, or outputs that cannot be written: one line before anything loads."""
-    for path, flag in ((args.json, "--json"), (args.plot, "--plot"), (args.gif, "--gif"), (args.plot_drift, "--plot-drift")):
-        if path:
-            check_output(path, flag)
     if args.plot_tables and not (args.table or args.tables):
         die("--plot-tables draws the tables of --table K RUN... or --ckpt PATH --tables")
     if args.plot_tables:
@@ -875,6 +936,7 @@ def check_flags(args):
         die("--baseline-ckpt adds rows to the --tables, a panel to the --gif or a curve to --plot-drift; give one")
     if not (args.ckpt or args.bench or args.table):
         die("--ckpt PATH is required (or --bench, or --table K RUN...)")
+    check_outputs(args)
 
 
 def check_method(args, cfg, path, table=False):
@@ -916,16 +978,19 @@ def load_model(args, device, report):
 
 
 def bench_command(args, device):
-    """--bench: --ckpt's model, or an untrained one of the cpu preset (timing only)."""
+    """--bench: --ckpt's model with its own sampler, or untrained models of the cpu preset, one per generative
+    process, DM and OT-CFM (timing only)."""
     if args.ckpt:
         ev = load_model(args, device, {})
-        model, cfg, run = ev.model, ev.cfg, ev.run
+        models, cfg, run = [ev.model], ev.cfg, ev.run
     else:
-        torch.manual_seed(0)
-        cfg, run = Point2PoseConfig(**CPU_PRESET), {}
-        print("bench without --ckpt: an untrained model of train.py's default (cpu preset) config (timing only)")
-        model = build_model(cfg).to(device)
-    return bench(model, test_set(args, run, cfg.T, cfg.N), args.bench_frames, device)
+        cfg, run, models = Point2PoseConfig(**CPU_PRESET), {}, []
+        print("bench without --ckpt: untrained models of train.py's default (cpu preset) config (timing only)")
+        for generative in ("dm", "cfm"):
+            torch.manual_seed(0)
+            models.append(build_model(dataclasses.replace(cfg, generative=generative)).to(device))
+    ds = test_set(args, run, cfg.T, cfg.N)
+    return {k: v for model in models for k, v in bench(model, ds, args.bench_frames, device).items()}
 
 
 def main_summary(ev, args, report):
@@ -947,6 +1012,19 @@ def main_summary(ev, args, report):
     return res, seqs
 
 
+def check_baseline(ev, baseline):
+    """--baseline-ckpt must be another model than --ckpt, MOVIN beside Point2Pose (each row then has its own
+    name), trained on the same data and skeleton (its rows join the tables of --ckpt's test set)."""
+    if ev.cfg.model == "movin" or baseline.cfg.model != "movin":
+        die(f"--baseline-ckpt {baseline.path} is a {NAMES[process(baseline.cfg)]} checkpoint and --ckpt {ev.path} a "
+            f"{NAMES[process(ev.cfg)]} one; expected a MOVIN baseline (train.py --model movin) beside a Point2Pose "
+            "--ckpt")
+    diff = [f"{n} {a!r} (--ckpt: {b!r})" for n, a, b in zip(DATA_KEYS, data_key(baseline), data_key(ev)) if a != b]
+    if diff:
+        die(f"--baseline-ckpt {baseline.path}: trained on other data or another skeleton than --ckpt {ev.path}: "
+            f"{', '.join(diff)}")
+
+
 def checkpoint_command(args, device, report):
     """--ckpt: the summary, then --plot / --gif, --plot-drift and --tables, as asked."""
     ev = load_model(args, device, report)
@@ -954,6 +1032,7 @@ def checkpoint_command(args, device, report):
     if args.baseline_ckpt:
         model_b, cfg_b, ckpt_b = _load(args.baseline_ckpt, device)
         baseline = Evaluator(args.baseline_ckpt, model_b, cfg_b, ckpt_b, args, device, tag=f"{args.baseline_ckpt}: ")
+        check_baseline(ev, baseline)
         report["baseline_checkpoint"] = args.baseline_ckpt
     res, seqs = main_summary(ev, args, report)
     try:
@@ -962,12 +1041,12 @@ def checkpoint_command(args, device, report):
         if args.gif:  # beside the baseline's predictions under the same protocol, at its own T and N
             side = baseline and (NAMES[baseline.method], *baseline(args.history, args.init, None, None, args.noise)[1:])
             draw_gif(args.gif, res, seqs, ev.cfg.parents, NAMES[ev.method], side)
-    except OSError as e:
-        fail(f"could not write --plot / --gif: {e.strerror or e}")
+    except data.WriteError as e:
+        fail(str(e))
     if args.plot_drift:
         report["drift_curves"] = plot_drift(ev, baseline, args)
     if args.tables:
-        report["tables"] = tables(ONE_CHECKPOINT, [ev] + ([baseline] if baseline else []), args, ref_ev=ev)
+        report["tables"] = tables(ONE_CHECKPOINT, [ev] + ([baseline] if baseline else []), args, ref_ev=ev)[0]
 
 
 def table_command(args, device, report):
@@ -975,8 +1054,8 @@ def table_command(args, device, report):
     evs, bad = load_runs(args.runs, args, device)
     if not evs:
         raise SystemExit(1)  # each run's error line is printed
-    report["tables"] = tables(list(TABLES) if args.table == "all" else [args.table], evs, args)
-    return bad
+    report["tables"], refused = tables(list(TABLES) if args.table == "all" else [args.table], evs, args)
+    return bad + refused
 
 
 def write_json(args, report):
@@ -990,6 +1069,15 @@ def write_json(args, report):
 
 
 def main(argv=None):
+    """The command line -> the report (--json's); Ctrl-C anywhere is one line of what was saved, exit code 130."""
+    start = len(data.WRITTEN)
+    try:
+        return run_command(argv)
+    except KeyboardInterrupt:
+        data.interrupted(data.written_since(start))
+
+
+def run_command(argv):
     args = build_parser().parse_args(argv)
     check_flags(args)
     if args.threads:

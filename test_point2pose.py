@@ -1,6 +1,8 @@
 """The paper's claims, one test each: the model (point2pose.py), the data (data.py), the CLIs (train.py,
 sample.py). Run: python -m pytest -q test_point2pose.py (-m "not slow": without the trainings, subprocesses
 and data builds, in about half a minute)"""
+import ast
+import contextlib
 import dataclasses
 import inspect
 import itertools
@@ -12,6 +14,7 @@ import signal
 import subprocess
 import sys
 import time
+import types
 import warnings
 
 import numpy as np
@@ -120,16 +123,16 @@ def test_group_patches_are_relative_to_fps_centres():
     assert torch.allclose(patches[:, :, 0], torch.zeros(2, 8, 3))   # the centre is its own nearest point
 
 
-def test_mini_pointnet_split_weight_equals_concatenating_point_and_patch_max():
+def test_f_local_is_the_mini_pointnet_of_each_patch_on_its_points_and_the_patch_max():
+    """Point-BERT's mini-PointNet (subsec:method_pc_enc): h = local1(patch / r) per point, then local2([h; max_M h])
+    per point, max over the M points, local3; written here with the concatenation the encoder never builds."""
     torch.manual_seed(0)
-    enc = point2pose.PointEncoder(Point2PoseConfig(no_global=True, k_p=8))
-    seen = {}
-    enc.local3.register_forward_hook(lambda m, inp, out: seen.setdefault("f_local", out))
-    enc(clouds(2, 64, seed=5).view(1, 2, 64, 3))
-    patches = group_patches(clouds(2, 64, seed=5), enc.cfg.G, enc.cfg.M)[0] / enc.cfg.sa_radius
-    h = enc.local1(patches)
-    h = torch.cat([h, h.max(2, keepdim=True)[0].expand_as(h)], -1)   # [point; patch max], as written
-    assert torch.allclose(seen["f_local"], enc.local3(enc.local2(h).max(2)[0]), atol=1e-5)
+    enc = point2pose.PointEncoder(Point2PoseConfig(no_global=True))   # F_p = F_local
+    p = clouds(2, 64, seed=5)
+    h = enc.local1(group_patches(p, enc.cfg.G, enc.cfg.M)[0] / enc.cfg.sa_radius)   # (B, G, M, 64)
+    h = torch.cat([h, h.max(2, keepdim=True)[0].expand_as(h)], -1)                 # [h; max_M h] (B, G, M, 128)
+    f_local = enc.local3(F.relu(enc.local2(h)).max(2)[0])                           # (B, G, k1)
+    assert torch.allclose(enc.features(p)[0], f_local, atol=1e-5)
 
 
 def test_rotation_6d_round_trip():
@@ -238,6 +241,24 @@ def test_ot_pair_on_64_has_no_improving_two_swap():
     assert plan_cost(x0, x1, p) < identity
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_ot_pair_on_32_has_no_improving_exchange_cycle(dtype):
+    """An exact certificate of optimality at a B that brute force cannot reach: a permutation p is a cheapest
+    assignment iff no cycle of columns k_1 -> k_2 -> ... -> k_1, each taking the next one's row, lowers the cost,
+    i.e. iff the graph with edges W[k, l] = C[p[l], k] - C[p[k], k] has no negative cycle (Floyd-Warshall)."""
+    g = torch.Generator().manual_seed(13)
+    normal = [torch.randn(32, 72, generator=g, dtype=dtype) for _ in range(2)]
+    corners = [torch.randint(0, 2, (32, 3), generator=g).to(dtype) for _ in range(2)]   # tied costs
+    for x0, x1 in (normal, corners):
+        p = ot_pair(x0, x1)
+        assert sorted(p.tolist()) == list(range(32))
+        C = ((x0.double()[:, None] - x1.double()[None]) ** 2).sum(-1)   # C[a, k]: x0[a] with x1[k]
+        D = C[p].T - C[p, torch.arange(32)][:, None]                    # W[k, l]: column k takes row p[l]
+        for m in range(32):                                             # shortest walks through columns 0..m
+            D = torch.minimum(D, D[:, m:m + 1] + D[m:m + 1])
+        assert D.diagonal().min() >= -1e-9
+
+
 # ---------------------------------------------------------------------------------------------- losses, DM, CFM
 
 def test_smooth_l1_equals_torch_with_beta_001():
@@ -292,15 +313,23 @@ def test_cfm_perturb_returns_the_pairs_ends_at_t0_and_t1():
 
 
 def test_training_noise_is_ot_paired_with_the_targets_per_factor():
+    """Perturb_OT-CFM at i = 0 with sigma = 0 is the noise Z_0 of (Z_0, Z_I) ~ pi(eps, X^gt): rows of one N(0, I)
+    draw of the generator, in the order that pairs them with the batch's poses at least cost, J and R apart."""
     model = Point2Pose(Point2PoseConfig(sigma=0.0, **SMALL))
     g = torch.Generator().manual_seed(11)
     x1 = torch.randn(6, 24, 9, generator=g)
-    z0 = model._ot_noise(x1, torch.Generator().manual_seed(12))
-    eps = torch.randn(6, 24, 9, generator=torch.Generator().manual_seed(12))
+    z0 = model.perturb(x1, torch.zeros(6, dtype=torch.long), torch.Generator().manual_seed(12))
+    g = torch.Generator().manual_seed(12)
+    draws = [torch.randn(6, 24, 9, generator=g) for _ in range(2)]    # the perturbation's eps and Z_0
+    plans = []
     for sl in (slice(0, 3), slice(3, 9)):                       # J and R are paired apart (factorized)
-        a, b = eps[..., sl].flatten(1), x1[..., sl].flatten(1)
+        a, b = z0[..., sl].flatten(1), x1[..., sl].flatten(1)
+        match = [(a[:, None] == d[..., sl].flatten(1)[None]).all(-1) for d in draws]   # (6, 6): row r is d's row q
+        plan = next(m.int().argmax(1).tolist() for m in match if (m.sum(0) == 1).all() and (m.sum(1) == 1).all())
         best = min(plan_cost(a, b, list(q)) for q in itertools.permutations(range(6)))
-        assert plan_cost(z0[..., sl].flatten(1), b, torch.arange(6)) == pytest.approx(best, rel=1e-6)
+        assert plan_cost(a, b, torch.arange(6)) == pytest.approx(best, rel=1e-6)
+        plans.append(plan)
+    assert plans[0] != plans[1]                                  # here the two factors' plans differ
 
 
 # ---------------------------------------------------------------------------------------------- metrics
@@ -370,29 +399,6 @@ def test_ablation_e_ignores_the_pose_history():
     assert torch.equal(a, b)                                             # nor through the heading frame
 
 
-def test_joint_cloud_starts_as_the_papers_duplicated_feature_then_gives_each_joint_its_own():
-    """joint_cloud (not in the paper): F_p = Duplicate(F_p^st, J) + each joint's cross-attention to the cloud
-    tokens, whose output layer starts at zero; it trains and samples like the paper's model."""
-    torch.manual_seed(0)
-    plain, model = Point2Pose(Point2PoseConfig(**SMALL)), Point2Pose(Point2PoseConfig(joint_cloud=True, **SMALL))
-    missing, unexpected = model.load_state_dict(plain.state_dict(), strict=False)
-    assert not unexpected and all(k.startswith(("joint_query", "point_encoder.joint_")) for k in missing)
-    P, H, X = batch(3, 4, 64)
-    assert torch.allclose(model.encode(P, H), plain.encode(P, H), atol=1e-6)
-    f_p = plain.encode(P, H)[..., SMALL["k_x"]:]
-    assert torch.equal(f_p, f_p[:, :1].expand_as(f_p))                   # every joint the same vector
-    loss = model.loss(P, H, X)
-    loss.backward()
-    assert model.point_encoder.joint_head[1].weight.grad.abs().sum() > 0
-    assert model.joint_query.grad is None or model.joint_query.grad.abs().sum() == 0   # behind a zero layer
-    with torch.no_grad():
-        torch.nn.init.normal_(model.point_encoder.joint_head[1].weight, std=0.1)
-    f_p = model.encode(P, H)[..., SMALL["k_x"]:]
-    assert (f_p - f_p[:, :1]).abs().amax(-1)[:, 1:].min() > 1e-3         # now no two joints alike
-    assert not torch.allclose(f_p, model.encode(P + 0.05 * torch.randn_like(P), H)[..., SMALL["k_x"]:])
-    assert model.sample(P, H, steps=2).shape == (3, 24, 9)
-
-
 def test_rotation_denoiser_residual_flag_adds_the_noisy_rotations():
     model = Point2Pose(Point2PoseConfig(rotation_residual=True, **SMALL))
     for p in model.denoiser_R.f_w.parameters():
@@ -402,75 +408,80 @@ def test_rotation_denoiser_residual_flag_adds_the_noisy_rotations():
     assert torch.equal(out[..., 3:], X[..., 3:])
 
 
-def test_denoiser_run_on_the_sampler_plan_is_its_forward():
-    model = Point2Pose(Point2PoseConfig(denoiser_blocks=2, rotation_residual=True, **SMALL))
-    g = torch.Generator().manual_seed(0)
-    den, w = model.denoiser_R, model.sampler_plan("cfm", 2)["R"][0]
-    x, e = torch.randn(3, 24, 6, generator=g), torch.randn(3, 24, 6, generator=g)
-    ctx = torch.randn(3, 24, den.f_k[0].in_features, generator=g)
+def test_denoise_is_the_coordinate_denoiser_then_the_rotation_denoiser_on_its_j_pred():
+    """eq:denoising_coord_rotation: J_pred = f_J(J_noisy, F_px, e_i, e_J); R_pred = f_R(R_noisy, J_pred, F_px, e_i,
+    e_J), whose keys are f^K_R([J_pred; F_px]) (eq:rotation_attn_qkv); X_pred = [J_pred; R_pred]."""
+    from point2pose import embeddings
+    model = Point2Pose(Point2PoseConfig(**SMALL))
+    P, H, X = batch(3, 4, 64)
+    i = torch.tensor([0, 7, 20])
     with torch.no_grad():
-        assert torch.allclose(den.run(x, den.query_e(e), den.keys(ctx), w), den(x, ctx, e), atol=1e-5)
+        f_px, e = model.encode(P, H), embeddings(i, 24)
+        j_pred = model.denoiser_J(X[..., :3], model.denoiser_J.keys(f_px), e)
+        r_pred = model.denoiser_R(X[..., 3:], model.denoiser_R.keys(torch.cat([j_pred, f_px], -1)), e)
+        assert torch.allclose(model.denoise(X, f_px, i), torch.cat([j_pred, r_pred], -1), atol=1e-6)
 
 
 @pytest.mark.parametrize("generative,cfm_sampler", [("dm", "literal"), ("cfm", "literal"), ("cfm", "euler")])
-def test_sample_is_the_loop_of_denoise_and_its_step_written_out(generative, cfm_sampler):
-    """alg:algorithm_inference / eq:cfm_inference_perturb with `denoise` on the whole pose at each level (the J
-    and R chains side by side): the sampler's J chain first and its batched R contexts change only rounding."""
-    model = Point2Pose(Point2PoseConfig(generative=generative, cfm_sampler=cfm_sampler, history_residual="last",
-                                        **SMALL)).eval()
-    cfg, steps = model.cfg, 5
-    P, H, _ = batch(1, 4, 64)
+def test_sample_is_the_j_chain_to_its_end_then_the_r_chain_on_its_j_preds(generative, cfm_sampler):
+    """alg:algorithm_inference written out: F_px once; the J chain from J_I ~ N(0, I) to its end by
+    eq:dm_inference_perturb_coord (DM) or eq:cfm_inference_perturb (OT-CFM, i = 0 is noise; euler: the ODE step);
+    then the R chain the same way, its denoiser at level i reading the J chain's J_pred_i. The output is the last
+    level's prediction (DM: abar_0 = 1 makes the last step return it; OT-CFM: the step to t = 1 is not taken).
+    The noise is the sampler's own draws, `window_noise`: n per window, J from its first 3 channels, R the last 6."""
+    from point2pose import embeddings, window_noise
+    model = Point2Pose(Point2PoseConfig(generative=generative, cfm_sampler=cfm_sampler, **SMALL)).eval()
+    cfg, steps, B = model.cfg, 5, 2
+    P, H, _ = batch(B, 4, 64)
     got = model.sample(P, H, generator=torch.Generator().manual_seed(1), steps=steps)
     n = steps + 1 if generative == "dm" else 1 if cfm_sampler == "euler" else 2 * steps - 1
-    noise = iter(torch.randn(n, 1, cfg.J, 9, generator=torch.Generator().manual_seed(1)))   # window 0's draws
-    with torch.no_grad():
-        f_px, anchor = model.encode(P, H), model.anchor(H)
-        x = next(noise)
+    noise = window_noise(B, n, cfg.J, torch.Generator().manual_seed(1), "cpu")   # (n, B, J, 9)
+    if generative == "dm":                                              # i = I, ..., 0 (a DDIM subsequence)
+        levels = torch.linspace(cfg.I, 0, steps + 1).round().long().tolist()
+    else:                                                               # i = t I, t = 0, 1/steps, ..., 1
+        levels = [k / steps * cfg.I for k in range(steps + 1)]
+
+    def step(x, pred, k, channels):                                   # X_noisy at level k -> level k + 1
+        i, i_next = levels[k], levels[k + 1]
         if generative == "dm":
-            levels = torch.linspace(cfg.I, 0, steps + 1).round().long().tolist()
-            for i, i_prev in zip(levels[:-1], levels[1:]):
-                x0 = model.denoise(x, f_px, i, anchor)
-                x = ddim_step(x, x0, model.abar[i], model.abar[i_prev], cfg.eta, next(noise))
-        for k in range(steps if generative == "cfm" else 0):
-            t, t_next = k / steps, (k + 1) / steps
-            x1 = model.denoise(x, f_px, t * cfg.I, anchor)
-            if k == steps - 1:
-                x = x1
-            elif cfm_sampler == "euler":
-                x = x + (t_next - t) * (x1 - x) / (1 - t)
-            else:
-                eps, z0 = next(noise), next(noise)
-                x = cfm_perturb(z0, x1, t_next, cfg.sigma, eps)
-    assert torch.allclose(got, x, atol=1e-5)
+            a, a_prev = float(model.abar[i]), float(model.abar[i_next])
+            eps_i = (x - math.sqrt(a) * pred) / math.sqrt(1 - a)
+            sigma = cfg.eta * math.sqrt((1 - a_prev) * (a_prev - a) / (a_prev * (1 - a)))
+            eps = noise[k + 1][..., channels]
+            return math.sqrt(a_prev) * pred + math.sqrt(max(0.0, 1 - a_prev - sigma ** 2)) * eps_i + sigma * eps
+        t, t_next = i / cfg.I, i_next / cfg.I
+        if cfm_sampler == "euler":
+            return x + (t_next - t) / (1 - t) * (pred - x)
+        eps, z0 = noise[2 * k + 1][..., channels], noise[2 * k + 2][..., channels]
+        return t_next * pred + (1 - t_next) * z0 + cfg.sigma * eps      # Perturb_OT-CFM(X_pred_i, i + 1)
 
-
-def test_history_residual_adds_the_gated_last_history_pose():
-    model = Point2Pose(Point2PoseConfig(history_residual="velocity", **SMALL))
-    P, H, X = batch(2, 4, 64)
-    assert torch.equal(model.anchor(H), 2 * H[:, -1] - H[:, -2])         # constant-velocity extrapolation
-    assert torch.equal(Point2Pose(Point2PoseConfig(history_residual="last", **SMALL)).anchor(H), H[:, -1])
-    assert Point2Pose(Point2PoseConfig(history_residual="none", **SMALL)).anchor(H) is None
-    f_px = model.encode(P, H)
-    plain = model.denoise(X, f_px, 3)
-    gate = model.gate_weight(f_px)                                # (B, J, 1)
-    skip = gate * H[:, -1]
-    anchored = model.denoise(X, f_px, 3, anchor=H[:, -1])
-    assert torch.allclose(anchored[..., :3], plain[..., :3] + skip[..., :3], atol=1e-6)
-    torch.nn.init.constant_(model.gate.bias, -1e4)              # a closed gate is the plain denoiser
-    assert torch.allclose(model.denoise(X, f_px, 3, anchor=H[:, -1]), plain, atol=1e-6)
+    with torch.no_grad():
+        f_px = model.encode(P, H)
+        e = [embeddings(torch.full((B,), float(i)), cfg.J) for i in levels[:-1]]
+        x, j_preds = noise[0][..., :3], []
+        for k in range(steps):                                          # the J chain to its end
+            j_preds.append(model.denoiser_J(x, model.denoiser_J.keys(f_px), e[k]))
+            if k < steps - 1:
+                x = step(x, j_preds[k], k, slice(0, 3))
+        x = noise[0][..., 3:]
+        for k in range(steps):                                          # then the R chain
+            r_pred = model.denoiser_R(x, model.denoiser_R.keys(torch.cat([j_preds[k], f_px], -1)), e[k])
+            if k < steps - 1:
+                x = step(x, r_pred, k, slice(3, 9))
+    assert torch.allclose(got, torch.cat([j_preds[-1], r_pred], -1), atol=1e-5)
 
 
 def test_history_augmentation_replaces_a_fraction_p_with_noise_and_offsets_the_rest():
-    model = Point2Pose(Point2PoseConfig(history_noise_p=0.25, history_jitter=0.02, **SMALL))
+    cfg = Point2PoseConfig(history_noise_p=0.25, history_jitter=0.02, **SMALL)
     H = torch.zeros(4000, 3, 24, 9)
-    out = model.augment_history(H, torch.Generator().manual_seed(0))
+    out = train.augment_history(cfg, H, torch.Generator().manual_seed(0))
     replaced = out.abs().amax((1, 2, 3)) > 0.5                 # N(0, 1) noise vs offsets of std <= 0.02
     assert abs(replaced.float().mean().item() - 0.25) < 0.03
     kept = out[~replaced]
     assert torch.allclose(kept[:, 0], kept[:, 2])               # one offset per window: velocity unchanged
     assert 0.005 < kept.std().item() < 0.02
-    off = Point2Pose(Point2PoseConfig(history_noise_p=0.0, history_jitter=0.0, history_turn_p=0.0, **SMALL))
-    assert torch.equal(off.augment_history(H + 1.0), H + 1.0)
+    off = Point2PoseConfig(history_noise_p=0.0, history_jitter=0.0, history_turn_p=0.0, **SMALL)
+    assert torch.equal(train.augment_history(off, H + 1.0, torch.Generator().manual_seed(0)), H + 1.0)
 
 
 def test_rot_z_turns_x_towards_y_and_inverts_with_the_opposite_angle():
@@ -485,11 +496,11 @@ def test_history_turn_turns_a_fraction_p_of_histories_about_z_as_a_whole():
     """history_turn_p: the history of a window turns about z by one uniform angle (all its frames, the
     coordinates and the root's rotation), as a rollout that lost its heading; the rest stays as it was."""
     from point2pose import rot_z, rotate_pose
-    model = Point2Pose(Point2PoseConfig(history_noise_p=0.0, history_jitter=0.0, history_turn_p=0.5, **SMALL))
+    cfg = Point2PoseConfig(history_noise_p=0.0, history_jitter=0.0, history_turn_p=0.5, **SMALL)
     g = torch.Generator().manual_seed(0)
     R = random_rotations(2000 * 3 * 24, g).float().view(2000, 3, 24, 3, 3)
     H = torch.cat([torch.randn(2000, 3, 24, 3, generator=g), matrix_to_rotation_6d(R)], -1)
-    out = model.augment_history(H, torch.Generator().manual_seed(1))
+    out = train.augment_history(cfg, H, torch.Generator().manual_seed(1))
     psi = lambda X: torch.atan2(X[:, :, 0, 4], X[:, :, 0, 3])         # (B, T-1) root headings
     turn = (psi(out) - psi(H) + math.pi) % (2 * math.pi) - math.pi     # (B, T-1)
     assert torch.allclose(turn, turn[:, :1].expand_as(turn), atol=1e-4)  # one angle per window
@@ -500,56 +511,30 @@ def test_history_turn_turns_a_fraction_p_of_histories_about_z_as_a_whole():
 
 
 def test_own_error_history_offsets_every_history_frame_by_the_models_error_on_the_window():
-    """history_self_p: a chosen window's history moves, all its frames alike, by u (X_pred - X_gt), u in [0, 2];
-    a model whose sample is the target leaves it as it was; rows limits the change to this call's rows."""
-    model = Point2Pose(Point2PoseConfig(history_self_p=1.0, **SMALL))
+    """history_self_p: with probability p a window's history moves, all its frames alike, by u (X_pred - X_gt),
+    u ~ U(0, 2), X_pred the model's own sample of the window; p = 0, a model that reads no history, or one whose
+    sample is the target, leaves the history as it was."""
+    model = Point2Pose(Point2PoseConfig(history_self_p=1.0, **SMALL)).eval()
     P, H, X = batch(6, 4, 64)
-    groups, g = model.group_frames(P), torch.Generator().manual_seed(0)
-    d = model.own_error_history(P, H, X, groups, slice(None), g) - H        # (B, T-1, J, 9)
+    own_error = lambda P, H, X: train.own_error_history(model, P, H, X, torch.Generator().manual_seed(0))
+    d = own_error(P, H, X) - H                                          # (B, T-1, J, 9)
     assert torch.allclose(d[:, 0], d[:, 2], atol=1e-6) and d.abs().amax((1, 2, 3)).min() > 0
-    x_pred = X + torch.linspace(-1, 1, 9)                               # a model off by a known error
-    model._sample = lambda f_px, anchor, generator, plan: x_pred[:len(f_px)]
-    d = model.own_error_history(P, H, X, groups, slice(None), g) - H
-    u = d[:, 0, 0, -1]                                                  # the last channel is off by +1
-    assert torch.allclose(d, u.view(-1, 1, 1, 1) * torch.linspace(-1, 1, 9), atol=1e-6) and 0 < u.min() and u.max() <= 2
-    model._sample = lambda f_px, anchor, generator, plan: X[:len(f_px)]
-    assert torch.equal(model.own_error_history(P, H, X, groups, slice(None), g), H)   # no error, no offset
-    del model._sample
-    sub = {k: v[:2] for k, v in groups.items()}
-    d = model.own_error_history(P[:2], H, X, sub, slice(0, 2), g) - H
-    assert d[2:].abs().max() == 0 and d[:2].abs().amax((1, 2, 3)).min() > 0
     model.cfg.history_self_p = 0.0
-    assert model.own_error_history(P, H, X, groups, slice(None), g) is H
-
-
-def test_rollout_history_makes_the_last_history_frames_the_models_own_k_step_predictions():
-    """history_rollout_k: from the history of the window k frames before, each of the k predictions becomes the
-    last history frame of the next window; a model that predicts the true next pose gives the true history
-    back; windows without k windows before them, and rows outside this call, keep their history."""
-    model = Point2Pose(Point2PoseConfig(history_self_p=1.0, history_rollout_k=2, **SMALL))
-    P, H, X = batch(4, 4, 64)
-    g = torch.Generator().manual_seed(0)
-    seq = torch.randn(4, 5, 24, 9, generator=g)                         # frames w-2 .. w+2 of each window's sequence
-    prev = (P[:, None].expand(-1, 2, -1, -1, -1), seq[:, :3], torch.tensor([True, True, True, False]))
-    model.sample = lambda points, history, generator=None, steps=None: history[:, -1] + 1   # off by +1 a step
-    out = model.rollout_history(H, prev, slice(None), g)
-    s2 = seq[:, 2]
-    assert torch.allclose(out[:3], torch.stack([s2, s2 + 1, s2 + 2], 1)[:3], atol=1e-6) and torch.equal(out[3], H[3])
-    flat = seq.flatten(0, 1)                                            # every frame differs from every other
-
-    def oracle(points, history, generator=None, steps=None):           # the pose after the history's last frame
-        return flat[[int((flat == h).flatten(1).all(1).nonzero()) + 1 for h in history[:, -1]]]
-    model.sample = oracle
-    assert torch.equal(model.rollout_history(H, prev, slice(None), g)[:3], seq[:3, 2:])
-    out = model.rollout_history(H, prev, slice(0, 2), g)
-    assert torch.equal(out[:2], seq[:2, 2:]) and torch.equal(out[2:], H[2:])
-    del model.sample                                                    # the model's own sampler
-    out = model.rollout_history(H, prev, slice(None), g)
-    assert torch.isfinite(out).all() and torch.equal(out[:3, 0], seq[:3, 2]) and not torch.equal(out[:3, 1:], seq[:3, 3:])
-    assert model.own_error_history(P, H, X, model.group_frames(P), slice(None), g) is H   # the rollout replaces it
-    assert model.rollout_history(H, None, slice(None), g) is H
-    with pytest.raises(ValueError, match="history_self_p > 0"):
-        Point2PoseConfig(history_rollout_k=2)
+    assert own_error(P, H, X) is H
+    for kw in (dict(no_pose_point=True), dict(regression=True)):          # models that read no history: none
+        assert train.own_error_history(Point2Pose(Point2PoseConfig(history_self_p=1.0, **kw, **SMALL)), P, H, X) is H
+    model.cfg.history_self_p = 1.0
+    err = torch.linspace(-1, 1, 9)                                      # a model off by a known error
+    model.sample = lambda points, history, *args, **kwargs: history[:, -1] + err
+    d = own_error(P, torch.zeros_like(H), torch.zeros_like(X))          # X_pred - X_gt = err
+    u = d[:, 0, 0, -1]                                                  # the last channel is off by +1
+    assert torch.allclose(d, u.view(-1, 1, 1, 1) * err, atol=1e-6) and 0 < u.min() and u.max() <= 2
+    model.cfg.history_self_p = 0.5                                      # a fraction p of 2000 windows
+    u = own_error(P[:1].expand(2000, -1, -1, -1), torch.zeros(2000, 3, 24, 9), torch.zeros(2000, 24, 9))[:, 0, 0, -1]
+    assert abs((u > 0).float().mean().item() - 0.5) < 0.05 and abs(u[u > 0].mean().item() - 1) < 0.1
+    model.cfg.history_self_p = 1.0
+    model.sample = lambda points, history, *args, **kwargs: X[:len(points)]   # no error, no offset
+    assert torch.equal(own_error(P, H, X), H)
 
 
 def test_heading_frame_turns_the_root_to_heading_zero_and_back():
@@ -563,6 +548,22 @@ def test_heading_frame_turns_the_root_to_heading_zero_and_back():
     assert torch.allclose(rotation_6d_to_matrix(Y[..., 0, 3:]), Rz[:, None] @ R[:, :, 0], atol=1e-5)
     assert torch.equal(Y[..., 1:, 3:], X[..., 1:, 3:])                  # rotations relative to a parent do not turn
     assert torch.allclose(rotate_pose(Y, Rz.transpose(1, 2)), X, atol=1e-5)
+
+
+def test_to_heading_frame_turns_clouds_and_history_alike_to_the_last_roots_heading_plus_a_turn():
+    """to_heading_frame: one R_z(-(psi + turn)) per window for its clouds and its history, psi the last history
+    pose's root heading, so that heading becomes -turn; off without heading_frame and for ablation (e)."""
+    from point2pose import heading_rotation, rotate_pose, to_heading_frame
+    P, H, _ = batch(3, 4, 64)
+    H[..., 3:] = matrix_to_rotation_6d(random_rotations(3 * 3 * 24, torch.Generator().manual_seed(1)).float()).view(3, 3, 24, 6)
+    turn = torch.tensor([0.0, 0.5, -3.0])
+    p, h, Rz = to_heading_frame(Point2PoseConfig(heading_frame=True, **SMALL), P, H, turn)
+    assert torch.allclose(Rz, heading_rotation(H[:, -1, 0, 3:], turn))
+    assert torch.allclose(p, torch.einsum("bij,btnj->btni", Rz, P), atol=1e-6) and torch.allclose(h, rotate_pose(H, Rz))
+    assert torch.allclose(torch.atan2(h[:, -1, 0, 4], h[:, -1, 0, 3]), -turn, atol=1e-5)
+    for off in (dict(heading_frame=False), dict(heading_frame=True, no_pose_point=True)):
+        p, h, Rz = to_heading_frame(Point2PoseConfig(**off, **SMALL), P, H, turn)
+        assert p is P and h is H and Rz is None
 
 
 def test_heading_frame_makes_the_prediction_turn_with_the_world():
@@ -589,13 +590,13 @@ def test_embeddings_are_as_written():
 
 
 @pytest.mark.parametrize("bad, message", [
-    (lambda P, H: (P[0], H), r"\(B, T, N, 3\)"),
-    (lambda P, H: (torch.cat([P, P[:, :1]], 1), torch.cat([H, H[:, :1]], 1)), "T=5"),
-    (lambda P, H: (P, H[:, :, :20]), "history"),
-    (lambda P, H: (P, H[:, :1]), "history"),
-    (lambda P, H: (P.index_fill(2, torch.tensor([3]), float("nan")), H), "NaN"),
-    (lambda P, H: (P, H.index_fill(2, torch.tensor([1]), float("inf"))), "inf"),
-    (lambda P, H: (P[:, :, :4], H), "fewer than the patch size"),
+    (lambda P, H: (P[0], H), r"points must be \(B, T, N, 3\) .*, got \(4, 64, 3\)"),
+    (lambda P, H: (torch.cat([P, P[:, :1]], 1), torch.cat([H, H[:, :1]], 1)), r"2 <= T <= 4 .*, got \(2, 5, 64, 3\)"),
+    (lambda P, H: (P, H[:, :, :20]), r"history must be \(2, 3, 24, 9\) \(B, T-1, J, 9\), got \(2, 3, 20, 9\)"),
+    (lambda P, H: (P, H[:, :1]), r"history must be \(2, 3, 24, 9\)"),
+    (lambda P, H: (P.index_fill(2, torch.tensor([3]), float("nan")), H), "points contains NaN or inf values"),
+    (lambda P, H: (P, H.index_fill(2, torch.tensor([1]), float("inf"))), "history contains NaN or inf values"),
+    (lambda P, H: (P[:, :, :4], H), r"N >= max\(M, G\) = 16, got \(2, 4, 4, 3\)"),
 ])
 def test_bad_inputs_raise_clear_errors(bad, message):
     model = Point2Pose(Point2PoseConfig(**SMALL))
@@ -609,16 +610,16 @@ def test_the_configs_defaults_are_the_papers_model_and_the_cpu_preset_lists_its_
     cfg = Point2PoseConfig()
     assert (cfg.T, cfg.N, cfg.J, cfg.I, cfg.lr, cfg.weight_decay, cfg.batch_size, cfg.epochs) == \
         (4, 256, 24, 20, 1e-4, 1e-4, 32, 30)                       # subsec:exp_imple, sec:supp_exp_detail
-    assert cfg.rotation_residual and cfg.train_i_closed              # eq:rotation_attn; i ~ U[0, I]
-    assert not (cfg.heading_frame or cfg.history_noise_p or cfg.history_jitter or cfg.history_turn_p)
-    assert cfg.history_residual == "none" and point2pose.PRESETS["paper"] == {}
-    cpu = Point2PoseConfig(**point2pose.PRESETS["cpu"])
+    assert cfg.rotation_residual and cfg.train_i_closed and cfg.eta == 1   # eq:rotation_attn; i ~ U[0, I]; sigma_t
+    assert not (cfg.heading_frame or cfg.history_noise_p or cfg.history_jitter or cfg.history_turn_p or cfg.history_self_p)
+    assert train.PRESETS["paper"] == {}
+    cpu = Point2PoseConfig(**train.PRESETS["cpu"])
     differ = {f.name for f in dataclasses.fields(cfg) if getattr(cfg, f.name) != getattr(cpu, f.name)}
-    assert differ == set(point2pose.PRESETS["cpu"])
+    assert differ == set(train.PRESETS["cpu"])
 
 
 def test_config_rejects_unknown_generative_process():
-    with pytest.raises(ValueError, match="generative"):
+    with pytest.raises(ValueError, match="^generative must be one of 'dm', 'cfm', got 'gan'$"):
         Point2PoseConfig(generative="gan")
 
 
@@ -641,11 +642,11 @@ def windowed_rollout(model, clouds, h0, method, g, T):
     return torch.stack(hist, 1)                                           # (B, F, J, 9)
 
 
-@pytest.mark.parametrize("extra", [{}, {"heading_frame": False}, {"joint_cloud": True}])
+@pytest.mark.parametrize("extra", [{}, {"heading_frame": False}])
 @pytest.mark.parametrize("method", ["dm", "cfm"])
 @pytest.mark.parametrize("B,frames", [(1, None), (3, None), (2, 3)])
 def test_tracker_reproduces_the_windowed_rollout(extra, method, B, frames):
-    cfg = Point2PoseConfig(**{**point2pose.PRESETS["cpu"], **SMALL, "N": 64, "I": 4, **extra})
+    cfg = Point2PoseConfig(**{**train.PRESETS["cpu"], **SMALL, "N": 64, "I": 4, "generative": method, **extra})
     heading_frame = cfg.heading_frame
     model = Point2Pose(cfg).eval()
     T = frames or cfg.T
@@ -693,7 +694,7 @@ def test_tracker_streams_advance_apart():
 def test_tracker_pads_sparse_clouds_and_samples_dense_ones_by_fps():
     model = Point2Pose(Point2PoseConfig(**{**SMALL, "N": 64, "I": 2})).eval()
     g = torch.Generator().manual_seed(1)
-    for n in (1, 20, 64, 500):
+    for n in (2, 20, 64, 500):
         cloud = torch.randn(n, 3, generator=g, dtype=torch.float64) + 3
         P = point2pose.sample_cloud(cloud, 64, torch.Generator().manual_seed(0))
         assert P.shape == (64, 3)
@@ -720,36 +721,41 @@ def sample_with_windows_4_to_7_replaced(model, seed=0):
 
 @pytest.mark.parametrize("generative,cfm_sampler", [("dm", "literal"), ("cfm", "literal"), ("cfm", "euler")])
 def test_a_windows_prediction_does_not_depend_on_the_other_windows_in_its_batch(generative, cfm_sampler):
-    # the history skip makes the windows' predictions differ, so that a coupling would show (see the next test)
     torch.manual_seed(0)
-    model = Point2Pose(Point2PoseConfig(generative=generative, cfm_sampler=cfm_sampler, history_residual="last",
-                                        **SMALL)).eval()
+    model = Point2Pose(Point2PoseConfig(generative=generative, cfm_sampler=cfm_sampler, **SMALL)).eval()
     a, b = sample_with_windows_4_to_7_replaced(model)
     assert not torch.equal(a[4:], b[4:])
     assert torch.equal(a[:4], b[:4])
 
 
 def test_batch_ot_sampler_couples_the_windows_of_a_batch():
-    # an untrained denoiser predicts nearly one pose for every window, and the plan may then not move;
-    # the history skip makes each window's prediction its own last history pose
+    """literal_batch_ot pairs each step's Z_0 with the batch's predictions: windows 0-3 sampled with windows 4-7
+    differ from windows 0-3 sampled alone, the same noise drawn for them (with "literal" they are equal)."""
     torch.manual_seed(0)
-    model = Point2Pose(Point2PoseConfig(cfm_sampler="literal_batch_ot", history_residual="last", **SMALL)).eval()
-    a, b = sample_with_windows_4_to_7_replaced(model)
-    assert not torch.equal(a[:4], b[:4])
+    model = Point2Pose(Point2PoseConfig(**SMALL)).eval()
+    P, H, _ = batch(8, 4, 64)
+    for sampler, coupled in (("literal", False), ("literal_batch_ot", True)):
+        model.cfg.cfm_sampler = sampler
+        a, b = (model.sample(P[:B], H[:B], generator=torch.Generator().manual_seed(0), steps=4) for B in (8, 4))
+        assert torch.equal(a[:4], b) != coupled
 
 
 def test_a_windows_noise_does_not_depend_on_the_batch_size():
-    model = Point2Pose(Point2PoseConfig(**SMALL))
-    a, b = (model._window_noise(B, 3, torch.Generator().manual_seed(0), "cpu") for B in (8, 5))
+    from point2pose import window_noise
+    a, b = (window_noise(B, 3, 24, torch.Generator().manual_seed(0), "cpu") for B in (8, 5))
     assert a.shape == (3, 8, 24, 9) and torch.equal(a[:, :5], b)
+    model = Point2Pose(Point2PoseConfig(**SMALL)).eval()
+    P, H, _ = batch(8, 4, 64)
+    a, b = (model.sample(P[:B], H[:B], generator=torch.Generator().manual_seed(0), steps=3) for B in (8, 5))
+    assert torch.equal(a[:5], b)                                        # nor the sample of its first windows
+
 
 def overfit(generative, ds, steps=600):
     """One fixed batch of 8 windows of the tiny toy set, the cpu preset's model at the SMALL widths without the
-    augmentations of the history and of its heading frame (regularisers that would set the loss floor), AdamW at
-    2e-3 (a short run)."""
+    random turn of its heading frame (a regulariser that would set the loss floor; the history augmentation is
+    train.py's and does not run here), AdamW at 2e-3 (a short run)."""
     torch.manual_seed(0)
-    model = Point2Pose(Point2PoseConfig(**{**point2pose.PRESETS["cpu"], **SMALL, "generative": generative, "history_noise_p": 0.0,
-                                           "history_jitter": 0.0, "history_turn_p": 0.0, "heading_jitter": 0.0}))
+    model = Point2Pose(Point2PoseConfig(**{**train.PRESETS["cpu"], **SMALL, "generative": generative, "heading_jitter": 0.0}))
     items = [ds[int(k)] for k in np.linspace(0, len(ds) - 1, 8).round()]
     P, H, X = (torch.stack([it[key] for it in items]) for key in ("points", "history", "target"))
     g = torch.Generator().manual_seed(3)
@@ -773,7 +779,7 @@ def test_overfitting_one_batch_loss_falls_5x_and_sample_recovers_joints(generati
     assert err < 20.0, err
 
 
-@pytest.mark.parametrize("kw", [dict(generative="cfm"), dict(generative="dm", **point2pose.PRESETS["cpu"]),
+@pytest.mark.parametrize("kw", [dict(generative="cfm"), dict(generative="dm", **train.PRESETS["cpu"]),
                                 dict(model="movin")], ids=["cfm", "dm_cpu_preset", "movin"])
 def test_the_mean_of_the_losses_and_gradients_of_row_blocks_is_the_whole_batchs(kw):
     model = point2pose.build_model(Point2PoseConfig(**SMALL, **kw))
@@ -799,19 +805,6 @@ def tiny_root(tmp_path_factory):
 @pytest.fixture(scope="module")
 def tiny_train(tiny_root):
     return data.ToyMVPose3D("train", T=4, N=64, size="tiny", root=tiny_root, workers=1)
-
-
-def test_get_batch_gives_the_k_windows_before_each_window_for_the_rollout(tiny_train):
-    k, idx = 2, [0, 1, 2, 5]                                            # windows 0 and 1 start their sequence
-    b = train.get_batch(tiny_train, idx, "cpu", k)
-    points, history, valid = b["prev"]
-    assert points.shape == (4, k, 4, 64, 3) and history.shape == (4, 3, 24, 9)
-    assert valid.tolist() == [tiny_train.earlier_windows(i) >= k for i in idx] == [False, False, True, True]
-    for r in (2, 3):
-        i = idx[r]
-        assert all(torch.equal(points[r, j], tiny_train[i - k + j]["points"]) for j in range(k))
-        assert torch.equal(history[r], tiny_train[i - k]["history"])
-    assert "prev" not in train.get_batch(tiny_train, idx, "cpu")
 
 
 def _rendered_frames(actions=("boxing", "jump_rotate_180", "running_circle"), frame=8, scale=0.5):
@@ -1353,16 +1346,32 @@ def train_args(out, data_root, *extra):
             "--log-every", "1", "--eval-every", "2", *TINY, *extra]
 
 
+def console_of(run):
+    """The file that holds what train.py printed for the `trained` run, beside its --out folder."""
+    return run.parent / (run.name + ".console.txt")
+
+
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory, data_root):
+    """A 2-epoch tiny run (4 steps); its stdout and stderr (the data build's too, where it builds data_root) go
+    to console_of(out), as `python train.py ... > FILE 2>&1` writes them."""
     out = tmp_path_factory.mktemp("run")
-    train.main(train_args(out, data_root, "--epochs", "2"))
+    with open(console_of(out), "w") as f, contextlib.redirect_stdout(f), contextlib.redirect_stderr(f):
+        train.main(train_args(out, data_root, "--epochs", "2"))
     return out
 
 
 def losses(out):
     with open(os.path.join(out, "log.jsonl")) as f:
         return [(r["step"], r["loss"]) for r in map(json.loads, f) if "loss" in r]
+
+
+QUICK = ["--steps", "1", "--max-seqs", "1"]  # one sampling step, one test sequence
+
+
+def rows(rep, kind, section=0):
+    """The rows of one section of table `kind` in a report of sample.main (its --json)."""
+    return rep["tables"][kind]["sections"][section]["rows"]
 
 
 def test_from_checkpoint_rebuilds_the_trained_model_from_its_own_config(trained):
@@ -1375,18 +1384,29 @@ def test_from_checkpoint_rebuilds_the_trained_model_from_its_own_config(trained)
         Point2Pose.from_checkpoint(str(trained / "missing.pt"))
 
 
-def test_every_flag_in_the_readme_commands_exists():
-    # each `python train.py ...` / `python sample.py ...` / `python data.py ...` line of the README names real flags
+def unknown_flags(text):
+    """The flags of the `python train.py ...` / `python sample.py ...` / `python data.py ...` commands in text
+    that the three command lines (their build_parser) do not have, and how many flags the commands name."""
     import re
     parsers = {"train.py": train.build_parser(), "sample.py": sample.build_parser(), "data.py": data.build_parser()}
     known = {k: {o for a in p._actions for o in a.option_strings} for k, p in parsers.items()}
+    named = [(script, flag) for script, rest in re.findall(r"python (train\.py|sample\.py|data\.py)([^\n`|#]*)", text)
+             for flag in re.findall(r"(?<![\w-])(--[a-z][a-z0-9-]*)", rest)]
+    return [f"python {script} ... {flag}: no such flag" for script, flag in named if flag not in known[script]], len(named)
+
+
+def test_every_flag_in_the_readme_commands_exists():
     readme = open(os.path.join(os.path.dirname(os.path.abspath(__file__)), "README.md")).read()
-    seen = 0
-    for script, rest in re.findall(r"python (train\.py|sample\.py|data\.py)([^\n`|#]*)", readme):
-        for flag in re.findall(r"(?<![\w-])(--[a-z][a-z0-9-]*)", rest):
-            assert flag in known[script], f"README: python {script} ... {flag}: no such flag"
-            seen += 1
-    assert seen > 20
+    bad, seen = unknown_flags(readme)
+    assert not bad and seen > 20, bad
+
+
+@pytest.mark.parametrize("module", [train, sample, data], ids=lambda m: m.__name__)
+def test_every_flag_in_a_clis_usage_examples_exists(module):
+    import re                                                # the examples at the top of its --help, each command
+    commands = [re.split(r" {2,}", ln.strip())[0] for ln in module.__doc__.splitlines()]   # before its comment
+    bad, seen = unknown_flags("\n".join(commands))
+    assert not bad and seen > 0, bad
 
 
 def test_help_lists_every_config_field(capsys):
@@ -1408,8 +1428,18 @@ def test_preset_paper_and_dry_run_print_the_resolved_config_without_loading_data
     cfg = train.main(["--dry-run", "--preset", "paper", "--data-root", str(root), "--out", str(out)])
     assert cfg == Point2PoseConfig() and "lr = 0.0001" in capsys.readouterr().out
     cfg = train.main(["--dry-run", "--lr", "5e-4", "--data-root", str(root), "--out", str(out)])
-    assert cfg == Point2PoseConfig(**{**point2pose.PRESETS["cpu"], "lr": 5e-4})   # the cpu preset, then flags
+    assert cfg == Point2PoseConfig(**{**train.PRESETS["cpu"], "lr": 5e-4})   # the cpu preset, then flags
     assert not root.exists() and not out.exists()
+
+
+def test_no_function_is_longer_than_50_lines():
+    long = []
+    for name in ("point2pose.py", "data.py", "train.py", "sample.py"):
+        with open(os.path.join(HERE, name)) as f:
+            tree = ast.parse(f.read())
+        long += [f"{name}:{n.lineno} {n.name}: {n.end_lineno - n.lineno + 1} lines" for n in ast.walk(tree)
+                 if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)) and n.end_lineno - n.lineno + 1 > 50]
+    assert not long, long
 
 
 def test_config_flags_parse_by_type():
@@ -1449,6 +1479,19 @@ def test_end_to_end(trained, data_root, tmp_path, capsys):
     assert f"{ov['pred']['mpjpe']:.2f}" in out
 
 
+def test_progress_written_to_a_file_is_short_lines_without_carriage_returns(trained, data_root, tmp_path):
+    """data.Progress off a terminal: a plain line at most every 10 s and the final one, no line redrawn with \\r,
+    for train.py (its steps; the data build's where it built the set) and sample.py (its evaluation)."""
+    with open(tmp_path / "sample.txt", "w") as f, contextlib.redirect_stdout(f), contextlib.redirect_stderr(f):
+        sample.main(["--ckpt", str(trained / "best.pt"), "--data-root", data_root, *QUICK, "--no-generalisation"])
+    for path, last in ((console_of(trained), "train: 4/4 steps in "),
+                       (tmp_path / "sample.txt", "test: gt history, init gt, T=4->4, N=64, noise 0: 9/9 frames in ")):
+        text = path.read_bytes().decode()                               # read_text would turn each \r into \n
+        lines = text.split("\n")
+        assert "\r" not in text and any(ln.startswith(last) for ln in lines), text
+        assert max(map(len, lines)) <= 200, max(lines, key=len)
+
+
 @pytest.mark.parametrize("history", ["gt", "ar"])
 def test_generalisation_protocols_split_the_test_frames_by_family_and_compare_the_same_takes(trained, data_root,
                                                                                             capsys, history):
@@ -1479,42 +1522,25 @@ def test_autoregressive_and_options(trained, data_root, capsys):
 
 
 def test_a_method_other_than_the_checkpoints_generative_process_is_refused(trained, data_root, capsys):
-    for argv in (["--ckpt", str(trained / "best.pt")], ["--tables-from", str(trained / "best.pt"), "--table", "t"]):
+    for argv in (["--ckpt", str(trained / "best.pt")], ["--table", "t", str(trained)]):
         with pytest.raises(SystemExit) as e:
             sample.main([*argv, "--method", "dm", "--data-root", data_root, "--steps", "1", "--max-seqs", "1"])
         err = capsys.readouterr().err.strip()
         assert e.value.code == 2 and err.startswith("error: --method dm does not match") and len(err.splitlines()) == 1, err
         assert "Point2Pose_OT-CFM" in err
 
-def test_tables(trained, data_root, capsys):
-    rep = sample.main(["--ckpt", str(trained / "best.pt"), "--data-root", data_root, "--tables", "--steps", "1",
-                       "--max-seqs", "1"])
+
+def test_tables_print_the_one_checkpoint_tables_with_the_papers_rows(trained, data_root, capsys):
+    rep = sample.main(["--ckpt", str(trained / "best.pt"), "--data-root", data_root, "--tables", *QUICK,
+                       "--no-generalisation"])
     out = capsys.readouterr().out
     for t in ("tab:cmp_baselines ", "tab:cmp_baselines_ar", "tab:cmp_lack_prior", "tab:cmp_noisy", "tab:cmp_novel_sensor"):
         assert t in out
     assert "T=4 -> T=3" in out and "Start from noise" in out and "N=64 -> N=32" in out
-    assert len(rep["tables"]["cmp_novel_sensor"]) == 2
-    rep = sample.main(["--tables-from", str(trained / "best.pt"), str(trained / "last.pt"), "--table", "ablation",
-                       "--data-root", data_root, "--steps", "1", "--max-seqs", "1"])
-    assert "tab:ablation" in capsys.readouterr().out and len(rep["table_ablation"]) == 2
+    assert list(rep["tables"]) == list(sample.ONE_CHECKPOINT)
+    assert [r["label"] for r in rows(rep, "cmp_novel_sensor")] == [   # N = 64, then the fewer points down to 32
+        "Point2Pose_OT-CFM (Ours): T=4 -> T=3, N=64", "Point2Pose_OT-CFM (Ours): T=4 -> T=3, N=64 -> N=32"]
 
-
-def test_ablation_rows_name_the_fields_that_differ_from_ours_heading_frame_included(trained, data_root, tmp_path):
-    good = torch.load(trained / "best.pt", weights_only=True)            # the frame has no parameters
-    torch.save({**good, "config": {**good["config"], "heading_frame": False}}, tmp_path / "no_frame.pt")
-    rep = sample.main(["--tables-from", str(tmp_path / "no_frame.pt"), str(trained / "best.pt"), "--table", "ablation",
-                       "--data-root", data_root, "--steps", "1", "--max-seqs", "1"])
-    assert [r["label"] for r in rep["table_ablation"]] == ["Ours w/o heading frame", "Point2Pose_OT-CFM (Ours)"]
-
-def test_sparse_table_rows_use_the_papers_window_for_their_N(trained, data_root, capsys, monkeypatch):
-    assert sample.SPARSE_T1[128] == 2  # tab:cmp_sparse: T=4 -> T=2 at N=128, T=4 -> T=3 at N=256 and N=64
-    argv = ["--tables-from", str(trained / "best.pt"), "--table", "sparse", "--data-root", data_root, "--steps", "1",
-            "--max-seqs", "1"]
-    monkeypatch.setitem(sample.SPARSE_T1, 64, 2)                         # the tiny checkpoint has N = 64
-    assert sample.main(argv)["table_sparse"][0]["label"] == "T=4 -> T=2, N=64"
-    monkeypatch.delitem(sample.SPARSE_T1, 64)                            # an N the paper has no row for
-    assert sample.main(argv)["table_sparse"][0]["label"] == "T=4 -> T=3, N=64"
-    assert sample.main(argv + ["--infer-frames", "4"])["table_sparse"][0]["label"] == "T=4 -> T=4, N=64"
 
 def test_resume_gives_the_same_losses(tmp_path, data_root):
     full, split = tmp_path / "full", tmp_path / "split"
@@ -1527,15 +1553,14 @@ def test_resume_gives_the_same_losses(tmp_path, data_root):
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
-def test_rollout_history_training_runs_and_resumes_to_the_same_losses(tmp_path, data_root):
-    flags = ("--epochs", "2", "--history-self-p", "1", "--history-rollout-k", "2")
+def test_training_with_the_history_recipe_stopped_and_resumed_gives_the_same_losses(tmp_path, data_root):
+    flags = ("--epochs", "2", "--history-self-p", "0.5", "--history-noise-p", "0.3", "--history-turn-p", "0.5")
     full, split = tmp_path / "full", tmp_path / "split"
     train.main(train_args(full, data_root, *flags))
-    train.main(train_args(split, data_root, *flags, "--stop-after", "2"))
+    train.main(train_args(split, data_root, *flags, "--stop-after", "3"))        # mid-epoch
     train.main(["--resume", "--out", str(split), "--data-root", data_root, "--log-every", "1", "--eval-every", "2"])
-    loss = [l for _, l in losses(full)]
-    assert losses(split) == losses(full) and all(math.isfinite(l) for l in loss)
-    assert Point2Pose.from_checkpoint(str(full / "last.pt")).cfg.history_rollout_k == 2
+    assert torch.load(split / "last.pt", weights_only=True)["config"]["history_self_p"] == 0.5   # resumed with it
+    assert len(losses(full)) == 4 and losses(split) == losses(full)            # exactly, step by step
 
 
 def torchrun(nproc, *args):
@@ -1578,8 +1603,9 @@ def test_ctrl_c_saves_then_exits(tmp_path, data_root, monkeypatch):
     monkeypatch.setattr(point2pose.Point2Pose, "loss", loss)
     before = signal.signal(signal.SIGINT, signal.default_int_handler)   # as in a terminal (a background job ignores it)
     try:
-        train.main(train_args(tmp_path, data_root, "--epochs", "50", "--eval-every", "100"))
-        assert torch.load(tmp_path / "last.pt", weights_only=True)["step"] == 3
+        with pytest.raises(SystemExit) as e:                            # exit code 130, after saving
+            train.main(train_args(tmp_path, data_root, "--epochs", "50", "--eval-every", "100"))
+        assert e.value.code == 130 and torch.load(tmp_path / "last.pt", weights_only=True)["step"] == 3
         assert signal.getsignal(signal.SIGINT) is signal.default_int_handler   # the handler is given back
     finally:
         signal.signal(signal.SIGINT, before)
@@ -1600,13 +1626,18 @@ def test_nan_loss_stops_and_keeps_last_good(tmp_path, data_root, monkeypatch):
     assert torch.load(tmp_path / "last.pt", weights_only=True)["step"] == 2
 
 
-def test_benches(trained, data_root, capsys):
+def test_train_bench_gives_gflops_against_the_matmul_peak_and_profiles_the_largest_ops(capsys):
     r = train.main(["--bench", "--bench-steps", "1", "--peak-size", "256", "--device", "cpu", "--profile", "5", *TINY])
     assert r["gflop_per_step"] > 0 and r["peak_gflops"] > 0 and "GFLOP/s" in capsys.readouterr().out
     top = [ms for _, ms in r["profile_top"]]  # the profile: 5 ops, the largest first, a share of products
     assert len(top) == 5 and top == sorted(top, reverse=True) and 0 < r["profile_matmul_share"] < 1
+
+
+def test_sample_bench_streams_a_checkpoint_frame_by_frame_with_its_own_sampler(trained, data_root):
     r = sample.main(["--bench", "--ckpt", str(trained / "best.pt"), "--data-root", data_root, "--bench-frames", "4"])
-    assert set(r["bench"]) == {"dm", "cfm"} and r["bench"]["cfm"]["stream_fps"] > 0
+    assert set(r["bench"]) == {point2pose.load_checkpoint(str(trained / "best.pt"))[1].generative}
+    assert all(b["stream_fps"] > 0 and b["sample_cloud_ms_per_frame"] > 0 and b["batched_frames_per_s"] > 0
+               for b in r["bench"].values())
 
 
 # -----------------------------------------------------------------------------
@@ -1644,7 +1675,7 @@ def test_bad_checkpoints(trained, tmp_path, capsys, data_root):
     assert "not a Point2Pose checkpoint" in refused(tmp_path / "bare.pt", capsys, data_root)
 
     torch.save({**good, "config": {**good["config"], "widht": 3}}, tmp_path / "unknown.pt")
-    assert "unknown field 'widht'" in refused(tmp_path / "unknown.pt", capsys, data_root)
+    assert "unknown fields ['widht'], missing fields []" in refused(tmp_path / "unknown.pt", capsys, data_root)
     torch.save({**good, "config": {**good["config"], "k1": 32}}, tmp_path / "mismatch.pt")
     assert "do not match" in refused(tmp_path / "mismatch.pt", capsys, data_root)
 
@@ -1701,7 +1732,10 @@ def one_line(err, message):
     (dict(history_noise_p=2.0), "history_noise_p must be a finite number in [0, 1]"),
     (dict(G=8, M=8, N=4), "need N >= 8 points, got N=4"),
     (dict(parents=(-1,) + (5,) * 23), "parents must be -1 for joint 0"),
-    (dict(schedule="square"), "schedule must be 'cosine' or 'linear'"),
+    (dict(schedule="square"), "schedule must be one of 'cosine', 'linear', got 'square'"),
+    (dict(eta=2), "eta must be a finite number in [0, 1], got 2"),
+    (dict(sa_radius=0.0), "sa_radius must be a finite number > 0, got 0.0"),
+    (dict(T=1.5), "T must be an integer >= 2, got 1.5"),
 ])
 def test_config_refuses_each_out_of_range_field(kw, message):
     with pytest.raises(ValueError, match=message.replace("[", r"\[")):
@@ -1709,17 +1743,17 @@ def test_config_refuses_each_out_of_range_field(kw, message):
 
 
 @pytest.mark.parametrize("bad, message", [
-    (lambda P, H: dict(points=P.numpy()), "points must be a torch.Tensor, got numpy.ndarray"),
-    (lambda P, H: dict(points=P.long()), "points must be a floating-point tensor (metres), got torch.int64"),
-    (lambda P, H: dict(history=H.bool()), "history must be a floating-point tensor"),
-    (lambda P, H: dict(points=P[:0], history=H[:0]), "B=0 windows"),
+    (lambda P, H: dict(points=P.numpy()), "points must be a floating-point torch.Tensor (metres), got numpy.ndarray"),
+    (lambda P, H: dict(points=P.long()), "points must be a floating-point torch.Tensor (metres), got torch.int64"),
+    (lambda P, H: dict(history=H.bool()), "history must be a floating-point torch.Tensor (metres), got torch.bool"),
+    (lambda P, H: dict(points=P[:0], history=H[:0]), "points must be (B, T, N, 3) with B >= 1"),
     (lambda P, H: dict(steps=0), "steps must be an integer in [1, I=20], got 0"),
     (lambda P, H: dict(steps=-1), "steps must be an integer in [1, I=20]"),
     (lambda P, H: dict(steps=21), "steps must be an integer in [1, I=20]"),
     (lambda P, H: dict(points=P * 1e30), "non-finite prediction: the input points reach"),
-    (lambda P, H: dict(points=P.double() * 1e300), "beyond the range of the model's torch.float32"),
+    (lambda P, H: dict(points=P.double() * 1e300), "points contains values beyond the range of torch.float32"),
 ])
-@pytest.mark.filterwarnings("ignore:invalid value encountered")  # ot_pair on the NaN of the 1e30 case
+@pytest.mark.filterwarnings("ignore:overflow encountered")  # FPS squares the distances of the 1e30 case
 def test_model_api_refuses_bad_input_with_one_line(bad, message):
     model = Point2Pose(Point2PoseConfig(**SMALL)).eval()
     P, H, _ = batch(2, 4, 64)
@@ -1772,16 +1806,18 @@ def test_train_refuses_bad_flags_before_anything_loads_or_is_written(tmp_path, c
     (["--bench-frames", "0"], "argument --bench-frames: must be an integer >= 1"),
     (["--json", "{tmp}"], "is a directory"),
     (["--plot", "/sys/p2p.png"], "cannot write in /sys"),
-    (["--train"], "--train works on the runs of --table K"),
-    (["--table", "additions", "--tables-from", "{tmp}/a.pt"], "--tables-from needs one --table of sparse, t"),
-    (["--table", "t", "--train-flags=--out x"], "--train-flags: --out is set by the table"),
+    (["--table", "t"], "--table K takes the runs to evaluate: --table K RUN [RUN ...]"),
+    (["{tmp}/run"], "{tmp}/run: a RUN is evaluated by --table K (or give --ckpt PATH)"),
+    (["--table", "t", "{tmp}/run"], "--table K RUN... takes its checkpoints as RUNs; leave --ckpt out"),
+    (["--table", "tab:ablation", "{tmp}/run"], "argument --table: invalid choice: 'tab:ablation'"),
+    (["--plot-tables", "{tmp}/bars"], "--plot-tables draws the tables of --table K RUN... or --ckpt PATH --tables"),
     (["--plot-drift", "/sys/d.png"], "cannot write in /sys"),
 ])
 def test_sample_refuses_bad_flags_before_evaluating(trained, data_root, tmp_path, capsys, flags, message):
     flags = [f.replace("{tmp}", str(tmp_path)) for f in flags]
     code, err = run_main(sample, capsys, "--ckpt", trained / "best.pt", "--data-root", data_root, *flags)
     assert code == 2 and not list(tmp_path.iterdir()) and not [n for n in os.listdir(data_root) if "N100000" in n]
-    one_line(err, message)
+    one_line(err, message.replace("{tmp}", str(tmp_path)))
 
 
 def _broken_npz(arr, key, value):
@@ -1836,8 +1872,10 @@ def test_clis_report_a_malformed_npz_in_one_line_and_write_nothing(trained, tmp_
 def test_train_takes_a_15_joint_skeleton_from_the_file(tmp_path, capsys):
     itop = (-1, 0, 1, 1, 1, 3, 4, 5, 6, 0, 0, 9, 10, 11, 12)
     np.savez(tmp_path / "itop.npz", **_npz_arrays(J=15, parents=itop))
-    spec = f"npz:{tmp_path / 'itop.npz'},{tmp_path / 'itop.npz'}"
-    train.main(["--out", str(tmp_path / "run"), "--dataset", spec, "--epochs", "1", "--device", "cpu", *TINY])
+    np.savez(tmp_path / "itop_val.npz", **_npz_arrays(J=15, parents=itop, seed=1))   # train and val: two files
+    spec = f"npz:{tmp_path / 'itop.npz'},{tmp_path / 'itop_val.npz'}"
+    train.main(["--out", str(tmp_path / "run"), "--dataset", spec, "--epochs", "1", "--device", "cpu", "--batch-size", "4",
+                *TINY])                                              # 5 windows: a batch of at most 5
     assert "J=15 joints" in capsys.readouterr().out
     assert torch.load(tmp_path / "run" / "last.pt", weights_only=True)["config"]["parents"] == list(itop)
     with pytest.raises(SystemExit) as e:                              # an explicit skeleton must agree
@@ -1941,14 +1979,12 @@ def test_movin_shapes_through_loss_and_sample_and_a_shorter_window_runs(T):
 
 
 def test_forward_is_the_loss_for_both_models_with_the_arguments_torchrun_passes():
-    """DistributedDataParallel calls forward: it must take what train.py gives loss (rows, check_finite, and
-    Point2Pose's prev) and return the same number."""
+    """DistributedDataParallel calls forward: it must take what train.py gives loss (rows, check_finite) and
+    return the same number."""
     P, H, X = batch(3, 4, 64)
-    prev = (P[:, None].expand(-1, 2, -1, -1, -1), H, torch.tensor([True, False, True]))
-    for cfg, extra in ((Point2PoseConfig(N=64, **MOVIN_SMALL), {}),
-                       (Point2PoseConfig(history_self_p=1.0, history_rollout_k=2, **SMALL), {"prev": prev})):
+    for cfg in (Point2PoseConfig(N=64, **MOVIN_SMALL), Point2PoseConfig(**SMALL)):
         model = point2pose.build_model(cfg)
-        args = dict(rows=slice(0, 2), check_finite=False, **extra)
+        args = dict(rows=slice(0, 2), check_finite=False)
         assert torch.equal(model(P, H, X, generator=torch.Generator().manual_seed(0), **args),
                            model.loss(P, H, X, generator=torch.Generator().manual_seed(0), **args))
 
@@ -2006,22 +2042,20 @@ def test_movin_prior_samples_differ_by_seed_and_repeat_for_the_same_seed():
     assert torch.allclose(first_two, a[:2], atol=1e-6)
 
 
-def test_a_checkpoint_without_the_model_field_loads_as_point2pose():
-    d = point2pose.config_to_dict(Point2PoseConfig(**SMALL))
-    old = {k: v for k, v in d.items() if k not in ("model", "z_dim", "beta", "experts")}   # before MOVIN existed
-    assert point2pose.config_from_dict(old) == Point2PoseConfig(**SMALL)
-    older = {k: v for k, v in old.items() if k != "history_self_p"}               # before history_self_p
-    assert point2pose.config_from_dict(older) == Point2PoseConfig(**SMALL)
-    with pytest.raises(ValueError, match="'z_dim' is missing"):                # a MOVIN checkpoint needs its own
-        point2pose.config_from_dict({k: v for k, v in {**d, "model": "movin"}.items() if k != "z_dim"})
-    with pytest.raises(ValueError, match="'sigma' is missing"):
-        point2pose.config_from_dict({k: v for k, v in d.items() if k != "sigma"})
+def test_a_checkpoints_config_round_trips_and_one_of_another_config_is_refused_by_name():
+    for cfg in (Point2PoseConfig(N=64, **MOVIN_SMALL), Point2PoseConfig(**SMALL)):
+        d = point2pose.config_to_dict(cfg)                              # plain data: the checkpoint's and the json's
+        assert json.loads(json.dumps(d)) == d and point2pose.config_from_dict(d) == cfg
+    with pytest.raises(ValueError, match=r"unknown fields \['foo'\], missing fields \['sigma'\]"):
+        point2pose.config_from_dict({**{k: v for k, v in d.items() if k != "sigma"}, "foo": 1})
 
 
 @pytest.fixture(scope="module")
 def movin_trained(tmp_path_factory, data_root):
     out = tmp_path_factory.mktemp("movin")
-    train.main(train_args(out, data_root, "--model", "movin", "--z-dim", "8", "--epochs", "2"))
+    train.main(["--out", str(out), "--data-size", "tiny", "--data-root", data_root, "--device", "cpu", "--log-every", "1",
+                "--eval-every", "2", "--N", "64", "--G", "8", "--d-model", "32", "--sa-nsample", "8",   # TINY's MOVIN fields
+                "--model", "movin", "--z-dim", "8", "--epochs", "2"])
     return out
 
 
@@ -2047,101 +2081,107 @@ def test_movin_trains_at_a_constant_rate_and_round_trips_through_sample_py(movin
 def test_tables_with_a_baseline_checkpoint_have_a_movin_row_where_the_paper_has_one(trained, movin_trained, data_root):
     rep = sample.main(["--ckpt", str(trained / "best.pt"), "--baseline-ckpt", str(movin_trained / "best.pt"),
                        "--data-root", data_root, "--tables", "--steps", "1", "--max-seqs", "1", "--no-generalisation"])
-    for table, rows in rep["tables"].items():
-        labels = [r["label"] for r in rows]
+    for table in rep["tables"]:
+        labels = [r["label"] for r in rows(rep, table)]
         assert ("MOVIN" in labels) == (table in ("cmp_baselines", "cmp_baselines_ar")), (table, labels)
 
 
-# --- sample.py --table K: a run directory per row and seed, cached evaluations, seeds as mean and range --------
-
-def slug(*flags):
-    return sample.config_slug(*sample.resolve_row(list(flags))[:2])
-
-
-def test_a_run_directory_is_named_by_the_fields_that_differ_from_the_cpu_or_the_paper_preset():
-    assert slug() == "ours"
-    assert [slug("--T", "2"), slug("--no-global"), slug("--heading-frame", "false"), slug("--history-noise-p", "0")] \
-        == ["T-2", "no-global", "heading-frame-false", "history-noise-p-0"]
-    assert slug("--preset", "paper", "--epochs", "9") == "preset-paper_epochs-9"   # shorter than the cpu preset's diff
-    assert slug("--N", "128", "--data-size", "tiny") == "N-128_data-size-tiny"      # data options too
-
-
-def test_rows_that_resolve_to_the_same_config_share_one_run_directory():
-    args = sample.build_parser().parse_args(["--table", "all", "--runs-dir", "R", "--seeds", "3"])
-    plan = sample.table_plan(list(sample.TABLES), args)
-    by_dir = {}
-    for p in plan:
-        by_dir.setdefault(p["dir"], []).append(point2pose.config_to_dict(p["row"]["cfg"]))
-    assert all(all(c == cs[0] for c in cs) for cs in by_dir.values())             # one config per directory
-    assert len({json.dumps(cs[0], sort_keys=True) for cs in by_dir.values()}) == len(by_dir)  # one directory per config
-    ours = [p["row"]["label"] for p in plan if p["dir"] == os.path.join("R", "ours_s3")]
-    assert len(ours) == 5 and "= the cpu preset (Ours)" in ours[-1]       # the paper + every addition is Ours
-    assert slug("--T", "4") == "ours" and len(by_dir) == 22
-
-
-TABLE_FLAGS = " ".join(TINY + ["--epochs", "2", "--data-size", "tiny"])  # the `trained` fixture's run
-
+# --- sample.py --table K RUN...: seeds as mean and range, each row against Ours ------------------------------
 
 @pytest.fixture(scope="module")
-def finished_runs(trained, tmp_path_factory):
-    """supp_ablation's two rows at seed 0, finished: Ours with its log's done record, the other a bare best.pt."""
-    runs = tmp_path_factory.mktemp("runs")
-    for d, log in (("ours", True), ("pc-last-frame-only", False)):
-        slug_d = slug(*(["--pc-last-frame-only"] if d != "ours" else []), *TABLE_FLAGS.split())
-        os.makedirs(runs / f"{slug_d}_s0")
-        torch.save(torch.load(trained / "best.pt", weights_only=True), runs / f"{slug_d}_s0" / "best.pt")
-        if log:
-            (runs / f"{slug_d}_s0" / "log.jsonl").write_text('{"step": 4, "loss": 1.0}\n{"step": 4, "done": true}\n')
-    return runs
+def other_runs(trained, tmp_path_factory):
+    """Runs made from the `trained` checkpoint without training: "seed1", a run folder of its config at seed 1
+    (its weights nudged, so its numbers differ), and "no_frame", its config with heading_frame=False (the frame
+    has no parameters)."""
+    d = tmp_path_factory.mktemp("other_runs")
+    good = torch.load(trained / "best.pt", weights_only=True)
+    model, g = Point2Pose.from_checkpoint(str(trained / "best.pt")), torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.02 * torch.randn(p.shape, generator=g))
+    os.makedirs(d / "seed1")
+    torch.save({**good, "model": model.state_dict(), "run": {**good["run"], "seed": 1}}, d / "seed1" / "best.pt")
+    torch.save({**good, "config": {**good["config"], "heading_frame": False}}, d / "no_frame.pt")
+    return {"seed1": d / "seed1", "no_frame": d / "no_frame.pt"}
 
 
-def table_argv(runs, data_root, *extra):
-    return ["--table", "supp_ablation", "--runs-dir", str(runs), "--train-flags", TABLE_FLAGS, "--data-root", data_root,
-            "--steps", "1", "--max-seqs", "1", *extra]
+def test_the_seeds_of_a_config_are_one_row_with_their_mean_and_range_judged_against_ours(trained, other_runs,
+                                                                                         data_root, capsys):
+    rep = sample.main(["--table", "ablation", str(other_runs["no_frame"]), str(trained), str(other_runs["seed1"]),
+                       "--data-root", data_root, *QUICK])
+    no_frame, ours = rows(rep, "ablation")                               # a row per config, in first-seen order
+    assert ours["label"] == "Point2Pose_OT-CFM (Ours)" and [r["seed"] for r in ours["runs"]] == [0, 1]
+    m = [r["mpjpe"] for r in ours["runs"]]
+    assert m[0] != m[1] and ours["mpjpe"] == {"mean": pytest.approx(sum(m) / 2), "lo": min(m), "hi": max(m), "n": 2}
+    assert ours["vs_ours"] == "Ours" and no_frame["vs_ours"] == sample.versus(no_frame["mpjpe"], ours["mpjpe"])
+    assert "mean (range) over seeds 0 1" in capsys.readouterr().out
 
 
-def test_a_table_whose_runs_are_finished_does_not_call_train_py(finished_runs, data_root, monkeypatch):
-    monkeypatch.setattr(sample, "_launch", lambda *a: pytest.fail(f"train.py was started: {a}"))
-    rep = sample.main(table_argv(finished_runs, data_root, "--train"))
-    rows = rep["table_supp_ablation"]["protocols"]["ar"]
-    assert [r["seeds"] for r in rows] == [[0], [0]] and rep["tables_missing"] == []
-    assert rows[0]["vs_ours"] == "Ours" and rows[1]["vs_ours"] in ("tie", "better", "worse")
+def test_a_run_named_twice_counts_once(trained, data_root):
+    rep = sample.main(["--table", "t", str(trained), str(trained / "best.pt"), "--data-root", data_root, *QUICK])
+    (row,) = rows(rep, "t")
+    assert row["mpjpe"]["n"] == 1
 
 
-class FakeRun:
-    """A train.py subprocess that has ended at once, successfully."""
-    returncode = 0
-
-    def poll(self):
-        return 0
-
-
-def test_unfinished_runs_are_resumed_and_missing_ones_trained_with_their_row_flags(tmp_path, data_root, monkeypatch):
-    ours = tmp_path / f"{slug(*TABLE_FLAGS.split())}_s0"
-    os.makedirs(ours)
-    (ours / "last.pt").write_bytes(b"")                                 # stopped before the end: no done record
-    (ours / "log.jsonl").write_text('{"step": 2, "loss": 1.0}\n')
-    started = []
-    monkeypatch.setattr(sample, "_launch", lambda argv, log: started.append(argv) or FakeRun())
-    rep = sample.main(table_argv(tmp_path, data_root, "--train", "--seeds", "0", "1", "--jobs", "2"))
-    assert started[0] == ["--resume", "--out", str(ours), "--data-root", data_root, "--threads", "1"]
-    assert started[1] == TABLE_FLAGS.split() + ["--seed", "1", "--out", str(ours)[:-1] + "1", "--data-root", data_root,
-                                                "--threads", "1"]
-    assert len(started) == 4 and sum("--pc-last-frame-only" in a for a in started) == 2
-    assert len(rep["tables_missing"]) == 4                            # the fake runs wrote nothing
+def test_a_run_that_cannot_be_read_or_has_other_data_is_one_line_and_the_others_are_evaluated(trained, tmp_path,
+                                                                                             data_root, capsys):
+    good = torch.load(trained / "best.pt", weights_only=True)
+    torch.save({**good, "run": {**good["run"], "data_size": "default"}}, tmp_path / "other_data.pt")
+    (tmp_path / "junk.pt").write_text("x")
+    runs = [trained / "best.pt", tmp_path / "junk.pt", tmp_path / "missing", tmp_path / "other_data.pt", trained / "last.pt"]
+    with pytest.raises(SystemExit) as e:
+        sample.main(["--table", "cmp_baselines", *map(str, runs), "--data-root", data_root,
+                     "--json", str(tmp_path / "t.json"), *QUICK])
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("error:")]
+    assert e.value.code == 1 and [ln.split(": ")[1] for ln in err] == list(map(str, runs[1:4])), err
+    assert "data_size 'default' (others: 'tiny')" in err[2]
+    table = rows(json.loads((tmp_path / "t.json").read_text()), "cmp_baselines")   # the json is written all the same
+    assert [r["label"] for r in table] == ["repeat last frame", "constant velocity", "Point2Pose_OT-CFM (Ours)"]
+    assert table[2]["mpjpe"]["n"] == 2                                     # best.pt and last.pt: one config
 
 
-def test_a_protocols_numbers_are_cached_beside_the_checkpoint_until_it_changes(finished_runs, data_root, monkeypatch):
-    sample.main(table_argv(finished_runs, data_root))
-    monkeypatch.setattr(sample, "evaluate", lambda *a, **k: pytest.fail("evaluated again"))
-    first = sample.main(table_argv(finished_runs, data_root))["table_supp_ablation"]["protocols"]["ar"]
-    ckpt = finished_runs / f"{slug(*TABLE_FLAGS.split())}_s0"
-    assert len(list(ckpt.glob("eval_ar-T3_*.json"))) == 1
-    os.utime(ckpt / "best.pt", ns=(1, 1))                                # another checkpoint: evaluated anew
-    with pytest.raises(pytest.fail.Exception, match="evaluated again"):
-        sample.main(table_argv(finished_runs, data_root))
-    assert first[0]["mpjpe"]["n"] == 1
+@pytest.mark.parametrize("flags, message", [
+    (["--history", "ar"], "--history applies to --ckpt PATH, not to --table K RUN... (each row of a table has its protocol)"),
+    (["--points", "32"], "--points applies to --ckpt PATH"),
+    (["--tables"], "--tables applies to --ckpt PATH"),
+    (["--gif", "{tmp}/seq.gif"], "--gif applies to --ckpt PATH"),
+])
+def test_a_table_of_runs_refuses_the_flags_of_one_checkpoint(trained, data_root, tmp_path, capsys, flags, message):
+    flags = [f.replace("{tmp}", str(tmp_path)) for f in flags]
+    code, err = run_main(sample, capsys, "--table", "t", trained, "--data-root", data_root, *flags)
+    assert code == 2 and not list(tmp_path.iterdir())
+    one_line(err, message)
 
+
+def test_ablation_rows_name_the_fields_that_differ_from_ours_heading_frame_included(trained, other_runs, data_root):
+    rep = sample.main(["--table", "ablation", str(other_runs["no_frame"]), str(trained), "--data-root", data_root,
+                       *QUICK])
+    assert [r["label"] for r in rows(rep, "ablation")] == ["Ours w/o heading frame (heading_frame=False)",
+                                                           "Point2Pose_OT-CFM (Ours)"]
+
+
+def test_sparse_table_rows_use_the_papers_window_for_their_N(trained, data_root, monkeypatch):
+    assert sample.SPARSE_T1[128] == 2  # tab:cmp_sparse: T=4 -> T=2 at N=128, T=4 -> T=3 at N=256 and N=64
+    argv = ["--table", "sparse", str(trained), "--data-root", data_root, *QUICK]
+    monkeypatch.setitem(sample.SPARSE_T1, 64, 2)                         # the tiny checkpoint has N = 64
+    assert rows(sample.main(argv), "sparse")[0]["label"] == "Point2Pose_OT-CFM (Ours): T=4 -> T=2, N=64"
+    monkeypatch.delitem(sample.SPARSE_T1, 64)                            # an N the paper has no row for
+    assert rows(sample.main(argv), "sparse")[0]["label"].endswith("T=4 -> T=3, N=64")
+    assert rows(sample.main(argv + ["--infer-frames", "4"]), "sparse")[0]["label"].endswith("T=4 -> T=4, N=64")
+
+
+def test_ours_is_the_row_without_an_ablation_nearest_to_the_cpu_preset_or_its_runs_preset():
+    def run(preset="cpu", **fields):
+        return [types.SimpleNamespace(cfg=Point2PoseConfig(**fields), run={"preset": preset})]
+    cpu = sample.CPU_PRESET
+    assert sample.reference([run(), run(**cpu, no_global=True), run(**cpu)]) == 2     # the cpu preset's config
+    assert sample.reference([run(**cpu, regression=True), run(**{**cpu, "lr": 1e-3})]) == 1   # an ablation never
+    assert sample.reference([run(**cpu, model="movin"), run(**cpu, T=2)]) == 1         # nor MOVIN
+    assert sample.reference([run("paper", lr=1e-3), run("paper")]) == 1   # a paper run: nearest to the paper's
+
+
+def test_samples_copy_of_the_cpu_preset_is_train_pys():
+    assert sample.CPU_PRESET == train.PRESETS["cpu"]   # sample.py does not import train.py
 
 def test_seed_stats_are_mean_and_range_and_overlapping_ranges_tie():
     assert sample.seed_stats([3.0, 1.0, 2.0]) == {"mean": 2.0, "lo": 1.0, "hi": 3.0, "n": 3}
@@ -2153,8 +2193,9 @@ def test_seed_stats_are_mean_and_range_and_overlapping_ranges_tie():
     assert sample.versus(None, ours) == "" and sample.seed_stats([]) is None
 
 
-def test_plot_tables_draws_a_bar_chart_per_table_from_the_cached_runs(finished_runs, data_root, tmp_path, capsys):
-    sample.main(table_argv(finished_runs, data_root, "--plot-tables", str(tmp_path / "bars")))
+def test_plot_tables_draws_a_bar_chart_per_table_of_the_runs(trained, data_root, tmp_path):
+    sample.main(["--table", "supp_ablation", str(trained), "--plot-tables", str(tmp_path / "bars"), "--data-root",
+                 data_root, *QUICK])
     assert open(tmp_path / "bars" / "table_supp_ablation.png", "rb").read(4) == b"\x89PNG"
 
 
@@ -2181,10 +2222,11 @@ def test_gif_with_a_baseline_checkpoint_shows_the_two_models_side_by_side(traine
 
 # --- slow tests: trainings, subprocesses and data builds (python -m pytest -m "not slow" runs the rest) -----------
 
-SLOW_FIXTURES = {"trained", "movin_trained", "data_root", "tiny_train", "tiny_root"}
+SLOW_FIXTURES = {"trained", "movin_trained", "movin_overfit", "data_root", "tiny_train", "tiny_root", "other_runs"}
 SLOW_TESTS = {
-    "test_a_damaged_cache_is_reported_and_rebuilt", "test_benches", "test_end_to_end", "test_fused_views_have_more_points",
+    "test_a_damaged_cache_is_reported_and_rebuilt", "test_end_to_end", "test_fused_views_have_more_points",
     "test_clis_report_a_malformed_npz_in_one_line_and_write_nothing", "test_every_ablation_builds_trains_one_step_and_samples",
+    "test_train_bench_gives_gflops_against_the_matmul_peak_and_profiles_the_largest_ops",
     "test_dataset_is_deterministic_for_a_seed_and_n_changes_without_rebuilding", "test_the_18_actions_are_distinct",
     "test_gif_with_a_baseline_checkpoint_shows_the_two_models_side_by_side", "test_plots_write_png_and_gif",
     "test_overfitting_one_batch_loss_falls_5x_and_sample_recovers_joints", "test_overwrite_replaces_the_run",
@@ -2197,3 +2239,510 @@ for _name, _test in list(globals().items()):
     if _name.startswith("test_") and callable(_test) and (
             _name in SLOW_TESTS or SLOW_FIXTURES & set(inspect.signature(_test).parameters)):
         globals()[_name] = pytest.mark.slow(_test)
+
+
+# ---- bad input: data.py and sample.py
+
+import errno  # noqa: E402  (this section's own import: the section is appended to the file)
+
+
+def _raiser(exc):
+    def raise_it(*args, **kwargs):
+        raise exc
+    return raise_it
+
+
+def _small_ckpt(path, run=None, **fields):
+    """An untrained checkpoint of the small test model (N = 64) in train.py's format, with its run options."""
+    cfg = Point2PoseConfig(**{"N": 64, **SMALL, **fields})
+    torch.manual_seed(0)
+    point2pose.save_checkpoint(str(path), {"format": point2pose.FORMAT, "config": point2pose.config_to_dict(cfg),
+                                           "model": point2pose.build_model(cfg).state_dict(), "step": 0,
+                                           "run": {"dataset": "toy", "data_size": "tiny", "seed": 0, **(run or {})}})
+    return path
+
+
+def _interrupted_line(err, message):
+    lines = [ln for ln in err.replace("\r", "\n").splitlines() if ln.strip()]
+    assert "Traceback" not in err and lines[-1] == f"interrupted: {message}", err
+    assert sum("interrupted" in ln for ln in lines) == 1, err
+
+
+def _full_disk(monkeypatch, module, name):
+    """module.name (np.savez, json.dump) writes part of its output into its file, then raises ENOSPC, as a full
+    disk does."""
+    def full(*args, **kwargs):
+        f = next(a for a in args if hasattr(a, "write"))
+        f.write(b"partial" if "b" in f.mode else "partial")
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    monkeypatch.setattr(module, name, full)
+
+
+def _read_only(path, monkeypatch):
+    """Make the folder path read-only: chmod where permissions hold, else (root ignores them) probe_dir fails."""
+    os.makedirs(path, exist_ok=True)
+    if os.geteuid() != 0:
+        os.chmod(path, 0o555)
+        return
+    real = data.probe_dir
+
+    def probe(d):
+        if os.path.realpath(d).startswith(os.path.realpath(path)):
+            raise OSError(errno.EROFS, os.strerror(errno.EROFS))
+        return real(d)
+    monkeypatch.setattr(data, "probe_dir", probe)
+
+
+def test_outputs_are_kept_without_overwrite_and_an_input_is_never_an_output(tmp_path, capsys):
+    _amass_file(tmp_path / "a.npz", 12, 30)
+    (tmp_path / "keep.npz").write_bytes(b"earlier output")
+    (tmp_path / "m.json").write_text('{"good": 1}')
+    mocap = (tmp_path / "a.npz").read_bytes()
+    for module, args, message in [
+            (data, ["--render-amass", "a.npz", "--out", "keep.npz"], "--out keep.npz exists; give --overwrite to replace it"),
+            (data, ["--render-amass", "a.npz", "--out", "a.npz", "--overwrite"], "--out a.npz is also an input (--render-amass a.npz)"),
+            (data, ["--render-amass", "a.npz", "--out", "o.npz", "--show", "o.npz"], "--out and --show name one file, o.npz"),
+            (sample, ["--ckpt", "a.npz", "--json", "m.json"], "--json m.json exists; give --overwrite to replace it"),
+            (sample, ["--ckpt", "a.npz", "--json", "./a.npz", "--overwrite"], "--json ./a.npz is also an input (--ckpt a.npz)"),
+            (sample, ["--table", "t", str(tmp_path), "--json", "best.pt"], "is also an input (RUN"),
+            (sample, ["--ckpt", "x.pt", "--dataset", "npz:a.npz", "--plot", "a.npz", "--overwrite"], "--plot a.npz is also an input (--dataset a.npz)"),
+            (sample, ["--ckpt", "x.pt", "--plot", "p.png", "--gif", "p.png"], "--plot and --gif name one file, p.png")]:
+        with contextlib.chdir(tmp_path):
+            code, err = run_main(module, capsys, *args)
+        assert code == 2, (args, err)
+        one_line(err, message)
+    assert (tmp_path / "keep.npz").read_bytes() == b"earlier output" and (tmp_path / "a.npz").read_bytes() == mocap
+    assert (tmp_path / "m.json").read_text() == '{"good": 1}'
+    assert sorted(os.listdir(tmp_path)) == ["a.npz", "keep.npz", "m.json"]
+    code, _ = run_main(data, capsys, "--render-amass", tmp_path / "a.npz", "--out", tmp_path / "keep.npz", "--overwrite")
+    assert code == 0 and data.NpzSequences(str(tmp_path / "keep.npz"), T=4, N=32).num_sequences == 1
+
+
+def _amass_bad(path, **change):
+    _amass_file(path, 12, 30)
+    arrays = dict(np.load(path))
+    arrays.update(change)
+    np.savez(path, **{k: v for k, v in arrays.items() if v is not None})
+
+
+@pytest.mark.parametrize("write, message", [
+    (lambda p: _amass_bad(p, poses=np.zeros((12, 100))),
+     "'poses' has shape (12, 100), expected (F, 72) SMPL, (F, 156) SMPL-H or (F, 165) SMPL-X"),
+    (lambda p: _amass_bad(p, poses=np.full((12, 156), np.nan)), "'poses' has NaN or inf at frames 0, 1, 2, 3, 4, ..."),
+    (lambda p: _amass_bad(p, trans=np.r_[np.zeros((11, 3)), [[0, np.inf, 0]]]), "'trans' has NaN or inf at frame 11"),
+    (lambda p: _amass_bad(p, trans=np.zeros((12, 2))), "'trans' has shape (12, 2), expected (F, 3) with F = 12"),
+    (lambda p: _amass_bad(p, trans=None), "missing key 'trans', expected trans (F, 3)"),
+    (lambda p: _amass_bad(p, trans=np.full((12, 3), 900.0)), "'trans' reaches 900, expected (F, 3) pelvis positions in metres"),
+    (lambda p: _amass_bad(p, mocap_framerate=np.array(np.inf)), "'mocap_framerate' is inf, expected one number in [1, 1000] fps"),
+    (lambda p: _amass_bad(p, mocap_framerate=np.array(1e-9)), "'mocap_framerate' is 1e-09, expected one number"),
+    (lambda p: _amass_bad(p, mocap_framerate=np.array(np.nan)), "'mocap_framerate' is nan"),
+    (lambda p: _amass_bad(p, mocap_framerate=np.array([30.0, 60.0])), "'mocap_framerate' has shape (2,)"),
+    (lambda p: _amass_bad(p, poses=np.zeros((1, 72)), trans=np.zeros((1, 3))), "'poses' has 1 frame at 30 fps, expected"),
+    (lambda p: p.write_bytes(b""), "empty file, expected an .npz archive"),
+    (lambda p: (_amass_file(p, 12, 30), p.write_bytes(p.read_bytes()[:500])), "unreadable .npz (truncated or corrupt?)"),
+    (lambda p: np.save(open(p, "wb"), np.zeros((12, 156))), "a single .npy array, expected an .npz archive"),
+    (lambda p: p.write_text("poses,trans\n0,0\n"), "not an .npz archive"),
+])
+def test_render_amass_checks_every_file_before_rendering_and_names_the_file_the_key_and_what_was_expected(
+        tmp_path, capsys, monkeypatch, write, message):
+    _amass_file(tmp_path / "good.npz", 12, 30)
+    write(tmp_path / "bad.npz")
+    rendered = []
+    monkeypatch.setattr(data, "_render_clip", lambda *a: rendered.append(a))
+    code, err = run_main(data, capsys, "--render-amass", tmp_path / "good.npz", tmp_path / "bad.npz", "--out",
+                         tmp_path / "out.npz")
+    assert code == 2 and not rendered and sorted(os.listdir(tmp_path)) == ["bad.npz", "good.npz"]
+    one_line(err, f"{tmp_path / 'bad.npz'}: {message}")
+
+
+def test_a_baseline_must_be_another_model_on_the_same_skeleton_and_data(tmp_path, capsys):
+    ours = _small_ckpt(tmp_path / "ours.pt")
+    movin = _small_ckpt(tmp_path / "movin.pt", **MOVIN_SMALL)
+    itop = (-1, 0, 1, 1, 1, 3, 4, 5, 6, 0, 0, 9, 10, 11, 12)
+    movin15 = _small_ckpt(tmp_path / "movin15.pt", {"dataset": "npz:itop.npz"}, J=15, parents=itop, **MOVIN_SMALL)
+    movin_big = _small_ckpt(tmp_path / "movin_default.pt", {"data_size": "default"}, **MOVIN_SMALL)
+    for ckpt, base, message in [
+            (ours, ours, f"--baseline-ckpt {ours} is a Point2Pose_OT-CFM checkpoint and --ckpt {ours} a Point2Pose_OT-CFM"
+                         " one; expected a MOVIN baseline"),
+            (movin, movin, "is a MOVIN checkpoint and --ckpt"),
+            (ours, movin15, "trained on other data or another skeleton than --ckpt"),
+            (ours, movin15, "J 15 (--ckpt: 24), parents (-1, 0, 1, 1, 1, 3"),
+            (ours, movin_big, "data_size 'default' (--ckpt: 'tiny')")]:
+        code, err = run_main(sample, capsys, "--ckpt", ckpt, "--baseline-ckpt", base, "--tables", "--data-root",
+                             tmp_path / "cache")
+        assert code == 2 and not (tmp_path / "cache").exists(), err   # refused before any data loads
+        one_line(err, message)
+
+
+def test_a_run_that_is_no_row_of_its_table_is_one_line_naming_it_and_the_field(tmp_path, capsys):
+    np.savez(tmp_path / "test.npz", **_npz_arrays())
+    ours = _small_ckpt(tmp_path / "ours.pt", {"dataset": f"npz:{tmp_path / 'test.npz'}"})
+    other_lr = _small_ckpt(tmp_path / "lr.pt", {"dataset": f"npz:{tmp_path / 'test.npz'}"}, lr=1e-3)
+    code, err = run_main(sample, capsys, "--table", "t", ours, other_lr, "--steps", "1", "--json", tmp_path / "t.json")
+    assert code == 1 and "Traceback" not in err                     # the error line, then the others' evaluation
+    assert [ln for ln in err.splitlines() if ln.startswith("error:")] == [
+        f"error: {other_lr}: not a row of t, whose rows differ from Ours ({ours}) in T only: lr=0.001 (Ours: 0.0001)"]
+    rep = json.loads((tmp_path / "t.json").read_text())                # the others' table is made all the same
+    assert [r["label"] for r in rows(rep, "t")] == ["Point2Pose_OT-CFM (Ours): T=4 -> T=3"]
+
+
+def test_clouds_without_extent_are_refused_naming_the_file_and_the_frames(tmp_path, capsys):
+    arr = _npz_arrays()
+    np.savez(tmp_path / "zero.npz", **{**arr, "points": np.zeros_like(arr["points"])})
+    one = arr["points"].copy()
+    one[arr["cloud_sizes"][:3].sum():arr["cloud_sizes"][:4].sum()] = [0.1, 0.2, 0.3]   # frame 3: one point, copied
+    np.savez(tmp_path / "flat.npz", **{**arr, "points": one})
+    with pytest.raises(ValueError) as e:
+        data.NpzSequences(str(tmp_path / "flat.npz"), T=4, N=16)
+    assert str(e.value).startswith(f"{tmp_path / 'flat.npz'}: the cloud of frame 3 has no extent (all its points equal)")
+    ckpt = _small_ckpt(tmp_path / "ours.pt")
+    code, err = run_main(sample, capsys, "--ckpt", ckpt, "--dataset", f"npz:{tmp_path / 'zero.npz'}", "--json",
+                         tmp_path / "m.json")
+    assert code == 1 and not (tmp_path / "m.json").exists()
+    one_line(err, f"{tmp_path / 'zero.npz'}: the clouds of frames 0, 1, 2, 3, 4, ... (11 of them) have no extent")
+
+
+def test_a_read_only_cache_folder_is_one_line_before_the_build(tmp_path, capsys, monkeypatch):
+    ro = tmp_path / "ro"
+    _read_only(ro, monkeypatch)
+    monkeypatch.setattr(data, "build", lambda *a, **k: pytest.fail("built into a read-only folder"))
+    code, err = run_main(data, capsys, "--build", "--size", "tiny", "--root", ro)
+    assert code == 1 and not os.listdir(ro)
+    one_line(err, f"cannot write the cache in {ro} (")
+    code, err = run_main(sample, capsys, "--ckpt", _small_ckpt(tmp_path / "ours.pt"), "--data-root", ro)
+    assert code == 1 and not os.listdir(ro)
+    one_line(err, f"cannot write the cache in {ro} (")
+
+
+def test_a_full_disk_is_one_line_at_the_failing_write_and_leaves_no_temporary_file(tmp_path, capsys, monkeypatch):
+    real_takes = data.takes
+    monkeypatch.setattr(data, "takes", lambda size, seed: real_takes(size, seed)[8:9])   # one take: a quick build
+    _full_disk(monkeypatch, np, "savez")
+    with pytest.raises(ValueError) as e:                               # the cache
+        data.ToyMVPose3D("val", N=64, size="tiny", root=str(tmp_path / "cache"), workers=1)
+    cache = data.cache_path(str(tmp_path / "cache"), "tiny", 0, 1)
+    assert str(e.value).startswith(f"could not write {cache} (No space left on device); give a writable cache folder")
+    assert not os.listdir(tmp_path / "cache")
+    monkeypatch.undo()
+    _amass_file(tmp_path / "a.npz", 12, 30)                            # data.py --render-amass --out
+    (tmp_path / "out.npz").write_bytes(b"earlier output")
+    _full_disk(monkeypatch, np, "savez")
+    code, err = run_main(data, capsys, "--render-amass", tmp_path / "a.npz", "--out", tmp_path / "out.npz", "--overwrite")
+    assert code == 1 and (tmp_path / "out.npz").read_bytes() == b"earlier output"
+    one_line(err, f"could not write {tmp_path / 'out.npz'} (No space left on device)")
+    monkeypatch.undo()
+    np.savez(tmp_path / "test.npz", **_npz_arrays())                   # sample.py --json
+    (tmp_path / "m.json").write_text('{"good": 1}')
+    _full_disk(monkeypatch, json, "dump")
+    code, err = run_main(sample, capsys, "--ckpt", _small_ckpt(tmp_path / "ours.pt"), "--dataset",
+                         f"npz:{tmp_path / 'test.npz'}", "--steps", "1", "--json", tmp_path / "m.json", "--overwrite")
+    assert code == 1 and (tmp_path / "m.json").read_text() == '{"good": 1}'
+    one_line(err, f"could not write --json {tmp_path / 'm.json'} (No space left on device)")
+    assert not [n for n in os.listdir(tmp_path) if ".tmp" in n]
+
+
+def test_ctrl_c_is_one_line_of_what_was_saved_and_exit_code_130(tmp_path, capsys, monkeypatch):
+    _amass_file(tmp_path / "a.npz", 12, 30)
+    monkeypatch.setattr(data, "render_take", _raiser(KeyboardInterrupt))
+    code, err = run_main(data, capsys, "--render-amass", tmp_path / "a.npz", "--out", tmp_path / "out.npz")
+    assert code == 130 and not (tmp_path / "out.npz").exists()
+    _interrupted_line(err, "nothing written")
+    np.savez(tmp_path / "test.npz", **_npz_arrays())
+    (tmp_path / "m.json").write_text('{"good": 1}')
+    monkeypatch.setattr(sample, "evaluate", _raiser(KeyboardInterrupt))
+    code, err = run_main(sample, capsys, "--ckpt", _small_ckpt(tmp_path / "ours.pt"), "--dataset",
+                         f"npz:{tmp_path / 'test.npz'}", "--json", tmp_path / "m.json", "--overwrite")
+    assert code == 130 and (tmp_path / "m.json").read_text() == '{"good": 1}'
+    _interrupted_line(err, "nothing written")
+    assert sorted(os.listdir(tmp_path)) == ["a.npz", "m.json", "ours.pt", "test.npz"]
+
+
+def _children(pid):
+    try:
+        with open(f"/proc/{pid}/task/{pid}/children") as f:
+            return f.read().split()
+    except OSError:
+        return []
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not os.path.exists(f"/proc/{os.getpid()}/task/{os.getpid()}/children"), reason="needs Linux /proc")
+def test_ctrl_c_in_the_builds_worker_pool_is_one_line_without_a_traceback(tmp_path):
+    """A real Ctrl-C reaches the whole process group (the terminal's): the build's workers ignore it."""
+    p = subprocess.Popen([sys.executable, os.path.join(HERE, "data.py"), "--build", "--root", tmp_path / "cache"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    t0 = time.time()
+    while len(_children(p.pid)) < 2 and time.time() - t0 < 120:    # the two workers render
+        time.sleep(0.05)
+    time.sleep(0.5)
+    os.killpg(p.pid, signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130 and not os.listdir(tmp_path / "cache")
+    _interrupted_line(err, "nothing written")
+
+
+# ---- bad input: train.py
+
+import pathlib  # noqa: E402  (this section's own imports: the section is appended to the file)
+import shutil  # noqa: E402
+
+
+def _train_one_line(err, message):
+    """One line, the last, naming the problem; no traceback (one_line, for train.py's errors and its Ctrl-C)."""
+    lines = [ln for ln in err.replace("\r", "\n").splitlines() if ln.strip()]
+    assert "Traceback" not in err and lines and message in lines[-1], err
+    assert sum(ln.startswith(("error:", "interrupted")) for ln in lines) == 1, err
+
+
+def _files(d):
+    """{name: bytes} of the files under d (nothing written wrong: the same before and after)."""
+    return {str(p.relative_to(d)): p.read_bytes() for p in sorted(pathlib.Path(d).rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def stopped_run(tmp_path_factory, data_root):
+    """A tiny run of 2 epochs (4 steps, the rate halved from step 2) stopped after step 1, to resume."""
+    out = tmp_path_factory.mktemp("stopped")
+    train.main(train_args(out, data_root, "--epochs", "2", "--stop-after", "1"))
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("flags, message", [
+    (["--generative", "dm"], "was trained with generative='cfm'; the flags give generative='dm' (a resume continues"),
+    (["--heading-frame", "false"], "heading_frame=True; the flags give heading_frame=False"),
+    (["--batch-size", "16"], "batch_size=32; the flags give batch_size=16"),
+    (["--dataset", "npz:a.npz,b.npz"], "dataset='toy'; the flags give dataset='npz:a.npz,b.npz'"),
+    (["--preset", "paper"], "preset='cpu'; the flags give preset='paper'"),
+    (["--data-size", "default"], "data_size='tiny'; the flags give data_size='default'"),
+    (["--views", "2"], "views=1; the flags give views=2"),
+    (["--gpc"], "gpc=False; the flags give gpc=True"),
+    (["--seed", "1"], "seed=0; the flags give seed=1"),
+    (["--val-windows", "8"], "val_windows=256; the flags give val_windows=8"),
+    (["--epochs", "1"], "epochs=2; the flags give epochs=1"),                     # fewer: the halving would move
+    (["--I", "8", "--lr", "1e-3"], "was trained with I=4, lr=0.0003; the flags give I=8, lr=0.001"),
+    (["--z-dim", "4"], "--z-dim: MOVIN only (--model movin); this run (Point2Pose_cfm) does not read it"),
+])
+def test_resume_refuses_a_changed_config_naming_each_field_old_and_new(stopped_run, data_root, capsys, flags, message):
+    before = _files(stopped_run)
+    code, err = run_main(train, capsys, "--resume", "--out", stopped_run, "--data-root", data_root, *flags)
+    assert code == 2 and _files(stopped_run) == before
+    one_line(err, message)
+
+
+@pytest.mark.slow
+def test_resume_allows_what_does_not_change_the_runs_math(stopped_run, data_root):
+    cfg = train.main(["--resume", "--out", str(stopped_run), "--data-root", data_root, "--dry-run", "--threads", "1",
+                      "--device", "cpu", "--log-every", "5", "--eval-every", "7", "--stop-after", "3", "--epochs", "3",
+                      "--preset", "cpu", "--seed", "0", "--data-size", "tiny", "--generative", "cfm", "--val-windows", "256"])
+    assert cfg.epochs == 3 and cfg.batch_size == 32 and cfg.generative == "cfm"
+
+
+@pytest.mark.slow
+def test_more_epochs_resume_as_the_longer_run_before_the_halving_and_are_refused_after_it(tmp_path, data_root, capsys):
+    longer, resumed = tmp_path / "longer", tmp_path / "resumed"
+    train.main(train_args(longer, data_root, "--epochs", "3"))                    # 6 steps, halved from step 4
+    train.main(train_args(resumed, data_root, "--epochs", "2", "--stop-after", "1"))   # halved from step 2
+    train.main(["--resume", "--out", str(resumed), "--data-root", data_root, "--epochs", "3", "--log-every", "1",
+                "--eval-every", "2"])
+    assert losses(resumed) == losses(longer) and len(losses(longer)) == 6          # exactly, step by step
+    past = tmp_path / "past"
+    train.main(train_args(past, data_root, "--epochs", "2", "--stop-after", "3"))  # at step 3, past the halving
+    before = _files(past)
+    code, err = run_main(train, capsys, "--resume", "--out", past, "--data-root", data_root, "--epochs", "3")
+    assert code == 2 and _files(past) == before
+    one_line(err, "--epochs 3 would halve the rate at step 4, not 2, but")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("change, message", [
+    (lambda c: {**c, "step": "1"}, "'step' is '1', expected an integer >= 0"),
+    (lambda c: {**c, "step": 1.0}, "'step' is 1.0, expected an integer >= 0"),
+    (lambda c: {**c, "step": -3}, "'step' is -3"),
+    (lambda c: {**c, "metrics": [1]}, "'metrics' is not a dict with a number 'best_val_mpjpe'"),
+    (lambda c: {k: v for k, v in c.items() if k != "rng"}, "'rng' lacks the byte tensors 'torch', 'generator'"),
+    (lambda c: {**c, "run": "toy"}, "'run' is not a dict of preset (str), seed (int)"),
+    (lambda c: {**c, "run": {**c["run"], "seed": "0"}}, "'run' is not a dict of"),
+    (lambda c: {**c, "optimizer": None}, "'optimizer' is not an optimizer's state dict"),
+    (lambda c: {**c, "optimizer": {"state": {}, "param_groups": []}}, "optimizer or RNG state does not fit the run"),
+    (lambda c: {**c, "rng": {**c["rng"], "torch": c["rng"]["torch"][:10]}}, "optimizer or RNG state does not fit"),
+    (lambda c: {**c, "step": 999}, "is at step 999, past the run's 4 steps"),
+])
+def test_a_last_pt_with_a_malformed_run_state_is_one_line(stopped_run, data_root, tmp_path, capsys, change, message):
+    out = tmp_path / "run"
+    out.mkdir()
+    torch.save(change(torch.load(stopped_run / "last.pt", weights_only=True)), out / "last.pt")
+    before = _files(out)
+    code, err = run_main(train, capsys, "--resume", "--out", out, "--data-root", data_root)
+    assert code == 1 and _files(out) == before
+    one_line(err, message)
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--model", "movin", "--generative", "dm"], "--generative: Point2Pose only (--model point2pose); this run (MOVIN) "
+                                                 "does not read it"),
+    (["--model", "movin", "--I", "8", "--joint-denoiser"], "--I, --joint-denoiser: Point2Pose only"),
+    (["--model", "movin", "--history-self-p", "0.5", "--heading-frame"], "--heading-frame, --history-self-p: Point2Pose"),
+    (["--model", "movin", "--d-denoiser", "64", "--k1", "32"], "--k1, --d-denoiser: Point2Pose only"),
+    (["--z-dim", "8"], "--z-dim: MOVIN only (--model movin); this run (Point2Pose_cfm) does not read it"),
+    (["--beta", "0.1", "--experts", "2"], "--beta, --experts: MOVIN only"),
+    (["--generative", "dm", "--sigma", "0.5"], "--sigma: OT-CFM only (--generative cfm); this run (Point2Pose_dm) "
+                                              "does not read it"),
+    (["--generative", "dm", "--cfm-sampler", "euler"], "--cfm-sampler: OT-CFM only"),
+    (["--schedule", "linear", "--eta", "0.5"], "--schedule, --eta: DM only (--generative dm); this run (Point2Pose_cfm)"),
+])
+def test_flags_that_do_not_apply_to_the_run_are_refused_with_the_reason(tmp_path, capsys, flags, message):
+    code, err = run_main(train, capsys, "--out", tmp_path / "out", "--data-root", tmp_path / "cache", *flags)
+    assert code == 2 and not list(tmp_path.iterdir())
+    one_line(err, message)
+
+
+def test_a_presets_values_and_the_fields_of_the_run_are_not_refused(tmp_path):
+    cfg = train.main(["--dry-run", "--out", str(tmp_path / "o"), "--model", "movin", "--z-dim", "8", "--beta", "0.1",
+                      "--experts", "2", "--G", "16", "--d-model", "64", "--sa-nsample", "8", "--lr", "1e-3"])
+    assert cfg.model == "movin" and cfg.heading_frame is False          # the cpu preset's Point2Pose fields: not given
+    cfg = train.main(["--dry-run", "--out", str(tmp_path / "o"), "--generative", "dm", "--schedule", "linear",
+                      "--eta", "0.5"])
+    assert cfg.heading_frame is True and cfg.schedule == "linear"
+
+
+@pytest.mark.slow
+def test_a_batch_larger_than_the_training_set_is_refused(tmp_path, data_root, capsys):
+    code, err = run_main(train, capsys, *train_args(tmp_path / "out", data_root, "--batch-size", "1000"))
+    assert code == 2 and not _files(tmp_path / "out")
+    one_line(err, "--batch-size 1000 is larger than the training set: 72 windows of --dataset toy --data-size tiny; "
+                  "give --batch-size 72 or less")
+
+
+@pytest.mark.parametrize("val", ["{a}", "{tmp}/./a.npz", "{tmp}/link.npz", "{tmp}/hard.npz"])
+def test_train_and_val_must_be_two_files(tmp_path, capsys, val):
+    np.savez(tmp_path / "a.npz", **_npz_arrays())
+    os.symlink(tmp_path / "a.npz", tmp_path / "link.npz")
+    os.link(tmp_path / "a.npz", tmp_path / "hard.npz")
+    spec = f"npz:{tmp_path / 'a.npz'},{val.format(a=tmp_path / 'a.npz', tmp=tmp_path)}"
+    code, err = run_main(train, capsys, "--out", tmp_path / "out", "--dataset", spec, *TINY)
+    assert code == 2 and not (tmp_path / "out").exists()
+    one_line(err, "training and validation are one file; best.pt would be chosen on the training data")
+
+
+def _torchrun_exit_codes(out):
+    """The exit code of each failed process in torchrun's report."""
+    return [int(ln.split(":")[1].split("(")[0]) for ln in out.splitlines() if ln.strip().startswith("exitcode")]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case, code, message", [
+    ("run in --out", 1, "already holds a run"),                                 # before the process group
+    ("batch", 2, "--batch-size 1000 is larger than the training set"),          # every process, after the data
+    ("npz", 1, "'rotations'[0, 0] is not a rotation"),                          # rank 0 reads first, the others wait
+])
+def test_torchrun_failures_are_one_line_from_rank_0_and_one_exit_code(trained, data_root, tmp_path, case, code, message):
+    out = trained if case == "run in --out" else tmp_path / "out"
+    args = {"run in --out": [], "batch": ["--batch-size", "1000"]}.get(case)
+    if args is None:
+        np.savez(tmp_path / "bad.npz", **_broken_npz(_npz_arrays(), "rotations", np.full((11, 24, 3, 3), 5.0)))
+        np.savez(tmp_path / "val.npz", **_npz_arrays())
+        args = ["--dataset", f"npz:{tmp_path / 'bad.npz'},{tmp_path / 'val.npz'}", "--batch-size", "4"]
+    before = _files(trained)
+    rc, log_ = torchrun(2, *train_args(out, data_root, *args))
+    errors = [ln for ln in log_.splitlines() if ln.startswith("error:")]
+    assert rc != 0 and len(errors) == 1 and message in errors[0], log_
+    assert _torchrun_exit_codes(log_) == [code, code], log_                     # no SIGTERM (-15) from torchrun
+    assert 'train.py", line' not in log_ and "[rank" not in log_, log_          # no process's own traceback
+    assert _files(trained) == before and (case == "run in --out" or not _files(out))
+
+
+def test_a_read_only_or_full_out_or_data_root_is_one_line_before_the_data_loads(tmp_path, capsys, monkeypatch):
+    real_probe = data.probe_dir
+    for flag, where in (("--out", tmp_path / "ro_out"), ("--data-root", tmp_path / "ro_cache")):
+        def read_only(d):  # as root, chmod 0o555 does not stop a write: the probe meets EROFS instead
+            if os.path.realpath(d) == os.path.realpath(where):
+                raise OSError(30, "Read-only file system")
+            return real_probe(d)
+        monkeypatch.setattr(data, "probe_dir", read_only)
+        args = {"--out": tmp_path / "out", "--data-root": tmp_path / "cache", flag: where}
+        code, err = run_main(train, capsys, *itertools.chain(*args.items()), "--data-size", "tiny", *TINY)
+        assert code == 1 and not (tmp_path / "cache").exists() and not _files(tmp_path)
+        one_line(err, f"{flag} {where} is not a writable directory (Read-only file system)")
+    monkeypatch.setattr(data, "probe_dir", real_probe)
+    monkeypatch.setattr(shutil, "disk_usage", lambda d: types.SimpleNamespace(total=10 ** 9, used=10 ** 9, free=1000))
+    code, err = run_main(train, capsys, "--out", tmp_path / "out", "--data-root", tmp_path / "cache", *TINY)
+    assert code == 1 and not (tmp_path / "cache").exists() and not _files(tmp_path)
+    one_line(err, f"--out {tmp_path / 'out'} has 0.00 MB free; the run's checkpoints need about")
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root ignores the permissions of a read-only folder")
+def test_a_chmod_read_only_data_root_is_one_line(tmp_path, capsys):
+    (tmp_path / "cache").mkdir(mode=0o555)
+    code, err = run_main(train, capsys, "--out", tmp_path / "out", "--data-root", tmp_path / "cache", *TINY)
+    assert code == 1 and not os.listdir(tmp_path / "cache")
+    one_line(err, "is not a writable directory (Permission denied)")
+
+
+@pytest.mark.slow
+def test_a_full_disk_while_the_resumed_log_is_rewritten_keeps_the_old_log(tmp_path, data_root, capsys, monkeypatch):
+    train.main(train_args(tmp_path, data_root, "--epochs", "2", "--stop-after", "3"))
+    before = _files(tmp_path)
+
+    def full(path, mode="r", *a, **k):  # train.py's open: a write of the log's temporary copy meets a full disk
+        if ".tmp" in str(path) and "w" in mode:
+            raise OSError(28, "No space left on device")
+        return open(path, mode, *a, **k)
+    monkeypatch.setattr(train, "open", full, raising=False)
+    code, err = run_main(train, capsys, "--resume", "--out", tmp_path, "--data-root", data_root)
+    assert code == 1 and _files(tmp_path) == before                              # no .tmp left, the old log kept
+    one_line(err, f"could not write {tmp_path / 'log.jsonl'} (No space left on device)")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("where", ["data", "setup"])
+def test_ctrl_c_before_the_first_step_is_one_line_and_writes_nothing(tmp_path, data_root, capsys, monkeypatch, where):
+    def interrupt(*a, **k):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(*{"data": (data, "make_dataset"), "setup": (train, "setup")}[where], interrupt)
+    code, err = run_main(train, capsys, *train_args(tmp_path / "out", data_root))
+    assert code == 130 and not _files(tmp_path)
+    _train_one_line(err, "interrupted before the first step: nothing saved")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("presses", [1, 2])
+def test_ctrl_c_during_a_step_is_one_line_exit_130_and_resumes_exactly(tmp_path, data_root, capsys, monkeypatch, presses):
+    full, split = tmp_path / "full", tmp_path / "split"
+    train.main(train_args(full, data_root, "--epochs", "2"))
+    real_loss, calls = point2pose.Point2Pose.loss, []
+
+    def loss(self, *a, **k):
+        calls.append(1)
+        for _ in range(presses if len(calls) == 3 else 0):   # during step 3: once (saved after it) or twice (quit)
+            os.kill(os.getpid(), signal.SIGINT)
+        return real_loss(self, *a, **k)
+    monkeypatch.setattr(point2pose.Point2Pose, "loss", loss)
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        code, err = run_main(train, capsys, *train_args(split, data_root, "--epochs", "2"))
+    finally:
+        signal.signal(signal.SIGINT, before)
+    step = 3 if presses == 1 else 2                                   # twice: step 3 never ends; last.pt is step 2's
+    assert code == 130 and torch.load(split / "last.pt", weights_only=True)["step"] == step
+    _train_one_line(err, f"interrupted at step {step}: saved {split / 'last.pt'} (continue with --resume --out {split})")
+    monkeypatch.setattr(point2pose.Point2Pose, "loss", real_loss)
+    train.main(["--resume", "--out", str(split), "--data-root", data_root, "--log-every", "1", "--eval-every", "2"])
+    assert losses(split) == losses(full)                              # exactly, step by step
+
+
+@pytest.mark.slow
+def test_a_real_ctrl_c_twice_ends_train_py_with_one_line_and_no_traceback(tmp_path, data_root):
+    p = subprocess.Popen([sys.executable, os.path.join(HERE, "train.py"), "--threads", "1",
+                          *train_args(tmp_path / "out", data_root, "--epochs", "500", "--eval-every", "1000")],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    for line in p.stdout:                                             # the terminal's Ctrl-C: the process group
+        if line.startswith("baselines"):
+            break
+    time.sleep(1)
+    os.killpg(p.pid, signal.SIGINT)
+    time.sleep(0.05)
+    os.killpg(p.pid, signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err
+    _train_one_line(err, "interrupted at step ")

@@ -25,6 +25,9 @@ Every field of Point2PoseConfig is a flag (its range and choices from the field'
 config is printed at start and stored in the checkpoint, which is a plain dict read back with
 torch.load(..., weights_only=True). Progress is one line redrawn on a terminal, a plain line at most every
 10 s in a file (data.Progress); log.jsonl gets a loss record every --log-every steps.
+Bad input is one line and an exit code: 2 for a flag refused (a flag that the run does not read, a resume whose
+flags change its run, a batch larger than the data), 1 for a run that failed (a file, a disk), 130 for Ctrl-C,
+which saves last.pt after the step in flight (a second Ctrl-C quits at once); under torchrun rank 0 alone prints.
 """
 
 import argparse
@@ -35,17 +38,27 @@ import json
 import math
 import operator
 import os
+import shutil
 import signal
 import sys
 import time
 import types
+
+
+def _interrupted_while_loading(signum, frame):
+    print("interrupted before the first step: nothing saved", file=sys.stderr, flush=True)
+    raise SystemExit(130)
+
+
+if __name__ == "__main__" and signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+    signal.signal(signal.SIGINT, _interrupted_while_loading)  # a Ctrl-C while torch loads: one line (main resets it)
 
 import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 
 import data
-from data import NONNEGATIVE, POSITIVE, ArgumentParser, fmt_time, median, number, probe_dir, resolve_device, time_call
+from data import NONNEGATIVE, POSITIVE, ArgumentParser, fmt_time, median, number, resolve_device, time_call
 from point2pose import (FORMAT, CheckpointError, Point2PoseConfig, build_model, config_to_dict, load_checkpoint,
                         model_name, mpjpe, pose_errors, rot_z, rotate_pose, save_checkpoint, value_range)
 
@@ -75,6 +88,25 @@ MOVIN_PRESETS = {
     "paper": dict(model="movin", epochs=120),
     "cpu": dict(model="movin", epochs=15),
 }
+
+
+# The config fields that one kind of run reads and the others do not. A flag given for a field that its run does not
+# read is refused (`check_applicable`; a preset's value is not a flag). point2pose.Movin reads the window (T, N), the
+# skeleton (J, parents), its PointNet++ (G, sa_radius, sa_nsample), d_model, n_head, the optimisation fields and its
+# own three; Point2Pose reads every field but those three, and each generative process its own sampler's fields.
+MOVIN_ONLY = {"z_dim", "beta", "experts"}
+MOVIN_READS = MOVIN_ONLY | {"model", "T", "N", "J", "parents", "G", "sa_radius", "sa_nsample", "d_model", "n_head",
+                            "lr", "weight_decay", "batch_size", "epochs"}
+ONLY_FOR = {  # kind of run: (the fields only it reads, the flag that makes a run of that kind)
+    "Point2Pose": ({f.name for f in dataclasses.fields(Point2PoseConfig)} - MOVIN_READS, "--model point2pose"),
+    "MOVIN": (MOVIN_ONLY, "--model movin"),
+    "OT-CFM": ({"sigma", "cfm_sampler"}, "--generative cfm"),
+    "DM": ({"schedule", "eta"}, "--generative dm"),
+}
+
+# What a run is besides its config, stored in the checkpoint as "run" (with the defaults of the flags that set it).
+# A resume continues it as it was: these, like the config's fields, cannot change (`resumed_config`).
+RUN_DEFAULTS = dict(preset="cpu", seed=0, dataset="toy", data_size="default", views=1, gpc=False, val_windows=256)
 
 
 def augment_history(cfg, history, generator=None):
@@ -215,7 +247,7 @@ def config_parser():
     """The flags that decide what a run trains: --preset, the data flags and one flag per Point2PoseConfig field.
     train.py's parser extends it; sample.py --table resolves each row's config and run directory with it."""
     p = ArgumentParser(add_help=False)
-    p.add_argument("--preset", default="cpu", choices=sorted(PRESETS),
+    p.add_argument("--preset", default=None, choices=sorted(PRESETS),
                    help="cpu (default): the paper plus the additions listed in train.PRESETS, sized for a "
                         "15-minute CPU run; paper: Point2PoseConfig() as the paper writes it. Flags override it")
     add_data_flags(p, training=True)
@@ -233,7 +265,7 @@ def resolve_config(args):
     flags given. ValueError for fields that do not fit together."""
     explicit = explicit_fields(args)
     presets = MOVIN_PRESETS if explicit.get("model") == "movin" else PRESETS
-    return Point2PoseConfig(**{**presets[args.preset], **explicit})
+    return Point2PoseConfig(**{**presets[args.preset or RUN_DEFAULTS["preset"]], **explicit})
 
 
 def build_parser():
@@ -245,12 +277,15 @@ def build_parser():
     p.add_argument("--seed", type=NONNEGATIVE, default=None,
                    help="seeds the weights, the data order and the noise (default: 0)")
     p.add_argument("--resume", action="store_true",
-                   help="continue OUT/last.pt exactly (its config, data and RNG states); flags given override its config")
+                   help="continue OUT/last.pt exactly (its config, data and RNG states); a flag may repeat its config, "
+                        "not change it, except --epochs upward before the rate's halving (and the machine, logging, "
+                        "eval and stop flags)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace the run in OUT (without it, an OUT holding last.pt, best.pt or log.jsonl is refused)")
     p.add_argument("--eval-every", type=POSITIVE, default=200,
                    help="steps between validation lines and checkpoints (default: 200)")
-    p.add_argument("--val-windows", type=POSITIVE, default=256, help="windows of the val split in each validation (default: 256)")
+    p.add_argument("--val-windows", type=POSITIVE, default=None,
+                   help="windows of the val split in each validation, which choose best.pt (default: 256)")
     p.add_argument("--log-every", type=POSITIVE, default=20,
                    help="steps between loss records in log.jsonl (default: 20; the progress line is timed, not counted)")
     p.add_argument("--stop-after", type=POSITIVE, default=None,
@@ -265,39 +300,112 @@ def build_parser():
 
 
 def configure(parser, args):
-    """The run's config: OUT/last.pt's with --resume (flags given override it; the weights must still fit), else
-    the preset's with the flags over it. Returns cfg, run (preset, seed, data), ckpt (or None), model (or None)
-    and the flags given for config fields."""
-    explicit = explicit_fields(args)
-    ckpt, model = None, None
+    """The run's config: OUT/last.pt's with --resume (a flag may repeat it, not change it: `resumed_config`), else the
+    preset's with the flags over it; either way the flags given must apply to it (`check_applicable`). Returns cfg,
+    run (RUN_DEFAULTS' keys), ckpt (or None), model (or None) and the flags given for config fields."""
+    explicit, ckpt, model = explicit_fields(args), None, None
+    given = {k: getattr(args, k) for k in RUN_DEFAULTS if getattr(args, k) is not None}
     if args.resume:
-        try:
-            model, cfg, ckpt = load_checkpoint(os.path.join(args.out, "last.pt"))
-        except CheckpointError as e:
-            raise SystemExit(f"error: --resume: {e}")
-        if explicit:
-            try:
-                cfg = dataclasses.replace(cfg, **explicit)
-            except ValueError as e:
-                parser.error(str(e))
-            model = build_model(cfg)
-            try:
-                model.load_state_dict(ckpt["model"])
-            except RuntimeError as e:
-                raise SystemExit(f"error: --resume: the flags {sorted(explicit)} change the model's shape: "
-                                 f"{str(e).splitlines()[-1].strip()[:200]}")
-        run = dict(ckpt.get("run", {}))
+        model, cfg, ckpt = resume_checkpoint(args.out)
+        check_applicable(parser, cfg, explicit)
+        run = dict(ckpt.get("run") or {})
+        cfg = resumed_config(parser, os.path.join(args.out, "last.pt"), cfg, run, explicit, given)
+        run = {**RUN_DEFAULTS, **run}
     else:
         try:
             cfg = resolve_config(args)
         except ValueError as e:  # fields that do not fit together, e.g. --N 16 under the G = 32 patches
             parser.error(str(e))
-        run = {"preset": args.preset}
-    for k, default in (("seed", 0), ("dataset", "toy"), ("data_size", "default"), ("views", 1), ("gpc", False)):
-        if getattr(args, k) is not None:
-            run[k] = getattr(args, k)
-        run.setdefault(k, default)
+        check_applicable(parser, cfg, explicit)
+        run = {**RUN_DEFAULTS, **given}
+    check_dataset(parser, run["dataset"])
     return cfg, run, ckpt, model, explicit
+
+
+def check_applicable(parser, cfg, explicit):
+    """Refuse the flags given for fields that cfg's run does not read (ONLY_FOR): they would change nothing."""
+    kinds = {"MOVIN"} if cfg.model == "movin" else {"Point2Pose", {"cfm": "OT-CFM", "dm": "DM"}[cfg.generative]}
+    bad, seen = [], set()
+    for kind, (names, flag) in ONLY_FOR.items():
+        flags = [n for n in explicit if n in names and n not in seen and kind not in kinds]
+        seen.update(flags)
+        if flags:
+            bad.append(f"{', '.join('--' + n.replace('_', '-') for n in flags)}: {kind} only ({flag}); this run "
+                       f"({model_name(cfg)}) does not read {'it' if len(flags) == 1 else 'them'}")
+    if bad:
+        parser.error("; ".join(bad))
+
+
+def resume_checkpoint(out):
+    """OUT/last.pt -> (model, cfg, ckpt), with one line for a file that is not a checkpoint or whose run state is not
+    one that train.py writes (`run_state_error`: setup would fail on it with a traceback, or resume it wrong)."""
+    path = os.path.join(out, "last.pt")
+    try:
+        model, cfg, ckpt = load_checkpoint(path)
+    except CheckpointError as e:
+        raise SystemExit(f"error: --resume: {e}")
+    why = run_state_error(ckpt)
+    if why:
+        raise SystemExit(f"error: --resume: {path}: {why}; not the state of a run that train.py wrote")
+    return model, cfg, ckpt
+
+
+def run_state_error(ckpt):
+    """What in a checkpoint's run state (step, metrics, optimizer, rng, run) is not as `checkpoint` writes it, or None."""
+    step, metrics, opt, rng, run = (ckpt.get(k) for k in ("step", "metrics", "optimizer", "rng", "run"))
+    run = {} if run is None else run  # older checkpoints have no "run": the defaults
+    checks = (
+        (type(step) is int and step >= 0, f"'step' is {step!r}, expected an integer >= 0"),
+        (isinstance(metrics, dict) and type(metrics.get("best_val_mpjpe")) in (int, float),
+         "'metrics' is not a dict with a number 'best_val_mpjpe'"),
+        (isinstance(opt, dict) and isinstance(opt.get("state"), dict) and isinstance(opt.get("param_groups"), list),
+         "'optimizer' is not an optimizer's state dict"),
+        (isinstance(rng, dict) and all(torch.is_tensor(rng.get(k)) and rng[k].dtype == torch.uint8
+                                       for k in ("torch", "generator")), "'rng' lacks the byte tensors 'torch', 'generator'"),
+        (isinstance(run, dict) and all(isinstance(run.get(k, v), type(v)) for k, v in RUN_DEFAULTS.items()),
+         f"'run' is not a dict of {', '.join(f'{k} ({type(v).__name__})' for k, v in RUN_DEFAULTS.items())}"))
+    return next((why for ok, why in checks if not ok), None)
+
+
+def resumed_config(parser, path, cfg, run, explicit, given):
+    """A resume continues the run in last.pt as it was: a flag that changes its config or its run (RUN_DEFAULTS'
+    keys) is refused, naming each field with its old and new value. Only --epochs may grow (setup's
+    `check_longer` then checks the schedule). Returns the config; fills the run's keys that an older file lacks."""
+    old, new = {**dataclasses.asdict(cfg), **run}, {**explicit, **given}
+    changed = [k for k, v in new.items() if k in old and not same_setting(k, old[k], v)]
+    if changed:
+        parser.error(f"--resume: {path} was trained with {', '.join(f'{k}={old[k]!r}' for k in changed)}; the flags "
+                     f"give {', '.join(f'{k}={new[k]!r}' for k in changed)} (a resume continues its run as it was, "
+                     "only --epochs may grow; for another run give --overwrite or another --out)")
+    run.update(given)
+    return dataclasses.replace(cfg, epochs=explicit.get("epochs", cfg.epochs))
+
+
+def same_setting(key, old, new):
+    """Whether a flag's value `new` continues a run trained with `old`: equal, or the same files (an npz --dataset by
+    another path), or for epochs as many or more."""
+    if key == "epochs":
+        return new >= old
+    if key == "dataset":
+        return data_files(old) == data_files(new)
+    return old == new
+
+
+def data_files(spec):
+    """--dataset as what it reads: npz:A,B as the files' real paths, toy as itself."""
+    return tuple(map(os.path.realpath, spec[4:].split(","))) if spec.startswith("npz:") else spec
+
+
+def check_dataset(parser, spec):
+    """npz:TRAIN.npz,VAL.npz must name two files: on the training file itself, best.pt would be chosen by what the
+    model has learnt. One file by two paths, or a hard link, is one file (os.path.samefile)."""
+    paths = spec[4:].split(",") if spec.startswith("npz:") else []
+    if len(paths) != 2:
+        return
+    same = os.path.samefile(*paths) if all(map(os.path.isfile, paths)) else len(set(data_files(spec))) == 1
+    if same:
+        parser.error(f"--dataset {spec}: training and validation are one file; best.pt would be chosen on the "
+                     "training data: give another VAL.npz")
 
 
 # -----------------------------------------------------------------------------
@@ -456,9 +564,33 @@ def check_out(out, resume, overwrite):
         raise SystemExit(f"error: --out {out} already holds a run ({', '.join(held)}); "
                          "continue it with --resume or replace it with --overwrite")
     try:
-        probe_dir(out)
+        data.probe_dir(out)
     except OSError as e:
         raise SystemExit(f"error: --out {out} is not a writable directory ({e.strerror or e})")
+
+
+def check_data_root(root, run):
+    """The toy set is built into --data-root on first use and its FPS results are cached there for each N: a folder
+    that cannot be written is refused before anything is built (npz data caches nothing)."""
+    if run["dataset"] != "toy":
+        return
+    try:
+        data.probe_dir(root)
+    except OSError as e:
+        raise SystemExit(f"error: --data-root {root} is not a writable directory ({e.strerror or e}); the toy set "
+                         "and its FPS caches are written there")
+
+
+def check_space(out, cfg, model):
+    """Refuse, before the data loads, an --out whose disk cannot hold the run's checkpoints: a new run writes last.pt
+    and best.pt, each through a temporary copy (a resume replaces them: one copy at a time), each about the weights
+    and AdamW's two moments: 3 times the weights' bytes. A disk that fills later fails at that write (`checkpoint`)."""
+    weights = sum(t.numel() * t.element_size() for t in (model or build_model(cfg)).state_dict().values())
+    need = (1 if os.path.exists(os.path.join(out, "last.pt")) else 3) * 3 * weights  # setup seeds its own model
+    free = shutil.disk_usage(out).free
+    if free < need:
+        raise SystemExit(f"error: --out {out} has {free / 1e6:.2f} MB free; the run's checkpoints need about "
+                         f"{need / 1e6:.2f} MB (last.pt, best.pt and the temporary file of each write)")
 
 
 def read_log(path, step):
@@ -506,6 +638,7 @@ def skeleton_from_data(cfg, datasets, fixed):
 def init_distributed(device, batch_size):
     """(rank, world, device) from torchrun's environment. WORLD_SIZE > 1 starts torch.distributed: gloo on the
     CPU, nccl on CUDA with LOCAL_RANK's GPU per process; batch_size is the global batch and must split evenly.
+    The first collective is `agree`'s: it ends every process where one failed the checks before it (`leave`).
     Without torchrun (WORLD_SIZE unset or 1) nothing starts: (0, 1, device)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world == 1:
@@ -518,36 +651,121 @@ def init_distributed(device, batch_size):
         torch.cuda.set_device(device)
     # the others may wait at a barrier while rank 0 builds the toy set or validates: minutes, not nccl's default 10
     dist.init_process_group("nccl" if device.startswith("cuda") else "gloo", timeout=datetime.timedelta(minutes=60))
+    code = agree(0, device)
+    if code:
+        leave(SystemExit(code), agreed=True)
     return dist.get_rank(), world, device
 
 
-def barrier(s):
+def exit_code(e):
+    """The exit status that SystemExit e gives: its int code, 1 for a message, 0 for None."""
+    return e.code if isinstance(e.code, int) else int(e.code is not None)
+
+
+def agree(code, device="cpu"):
+    """Under torchrun: the largest exit code of all processes (all_reduce; 0: none failed). Every process calls it at
+    the same points: once the checks before the process group are done (init_distributed, or `leave` for one that
+    failed them) and at the end of each block that rank 0 runs alone (`together`)."""
+    t = torch.tensor([code], device=device)
+    dist.all_reduce(t, op=dist.ReduceOp.MAX)
+    return int(t.item())
+
+
+def leave(e, agreed=False):
+    """End this torchrun process for SystemExit e, every process with the same code: e's line (main shows rank 0's
+    output alone), then, unless the code was `agree`d already, `agree` on it with the others (first starting the
+    process group, for a failure before it); then exit at once (os._exit), before torchrun, which stops the other
+    processes as soon as one ends, can cut one short with SIGTERM. Every process fails at the same point."""
+    code = exit_code(e)
+    if isinstance(e.code, str):
+        print(e.code, file=sys.stderr)
+    with contextlib.suppress(RuntimeError):  # the others left already (a Ctrl-C reaches every process)
+        if not agreed and not dist.is_initialized():
+            dist.init_process_group("gloo", timeout=datetime.timedelta(minutes=5))
+        if not agreed:
+            code = agree(code, "cuda" if dist.get_backend() == "nccl" else "cpu")
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
+@contextlib.contextmanager
+def together(s):
+    """A block that rank 0 runs alone (a file written, the data built first) and the others wait for: under torchrun
+    its end is a barrier at which every process learns whether one failed in it (a SystemExit), and then all
+    `leave` with its code. Without torchrun the block runs as it is."""
+    failure = SystemExit(0)
+    try:
+        yield
+    except SystemExit as e:
+        if s.world == 1:
+            raise
+        failure = e
     if s.world > 1:
-        dist.barrier()
+        code = agree(exit_code(failure), s.device)
+        if code:
+            leave(failure if exit_code(failure) else SystemExit(code), agreed=True)
+
+
+def read_datasets(s):
+    """The training set and the val split. A malformed npz or sequences shorter than T (ValueError), or a cache that
+    cannot be written (a full --data-root: data.atomic_output leaves no temporary file): one line."""
+    kw = dict(size=s.run["data_size"], views=s.run["views"], root=s.args.data_root, gpc=s.run["gpc"])
+    try:
+        return [data.make_dataset(s.run["dataset"], split, s.cfg.T, s.cfg.N, **kw) for split in ("train", "val")]
+    except ValueError as e:
+        raise SystemExit(f"error: {e}")
+    except OSError as e:
+        raise SystemExit(f"error: {e.filename or s.args.data_root}: {e.strerror or e} (while reading or caching the "
+                         f"data of --dataset {s.run['dataset']}; no cache was left half-written)")
 
 
 def load_data(s, explicit, ckpt):
     """The training windows and a fixed set of windows of the validation split (its own subjects; never the test
     split, which only sample.py reads); the toy world is the same for every --seed. Under torchrun rank 0 reads
-    (and on first use builds) the data first, the others after it. Returns the config with the data's skeleton."""
-    t0, kw = time.time(), dict(size=s.run["data_size"], views=s.run["views"], root=s.args.data_root, gpc=s.run["gpc"])
+    (and on first use builds) the data first, the others after it. Sets the config's skeleton from the data."""
+    t0 = time.time()
     s.run["val_split"] = "val"
-    if s.rank > 0:
-        barrier(s)
-    try:  # a malformed npz, or sequences shorter than T: one line, nothing written
-        s.train_ds = data.make_dataset(s.run["dataset"], "train", s.cfg.T, s.cfg.N, **kw)
-        val_ds = data.make_dataset(s.run["dataset"], "val", s.cfg.T, s.cfg.N, **kw)
-    except ValueError as e:
-        raise SystemExit(f"error: {e}")
-    if s.rank == 0:
-        barrier(s)
+    for first in (True, False):
+        with together(s):
+            if (s.rank == 0) == first:
+                s.train_ds, val_ds = read_datasets(s)
     fixed = "the checkpoint's" if ckpt is not None else ", ".join(f"--{k}" for k in ("J", "parents") if k in explicit)
     s.cfg = skeleton_from_data(s.cfg, (s.train_ds, val_ds), fixed)
-    val_idx = torch.linspace(0, len(val_ds) - 1, min(s.args.val_windows, len(val_ds))).round().long().unique()
+    check_batch(s)
+    val_idx = torch.linspace(0, len(val_ds) - 1, min(s.run["val_windows"], len(val_ds))).round().long().unique()
     s.val, s.n_val = get_batch(val_ds, val_idx, s.device), len(val_idx)
     s.ref = baselines(s.val)
     print(f"data: {len(s.train_ds)} training windows, {len(val_ds)} validation windows ({s.n_val} used), "
           f"{time.time() - t0:.1f}s")
+
+
+def check_batch(s):
+    """A batch must fit in the training set (a larger one would run smaller batches than it says); a resumed run's
+    training set must be the one it was trained on (its windows' count, stored in the run: else the resume is not
+    the run it continues)."""
+    n, B = len(s.train_ds), s.cfg.batch_size
+    if B > n:
+        size = f" --data-size {s.run['data_size']}" if s.run["dataset"] == "toy" else ""
+        refuse(f"--batch-size {B} is larger than the training set: {n} windows of --dataset {s.run['dataset']}"
+               f"{size}; give --batch-size {n} or less")
+    if s.run.setdefault("train_windows", n) != n:
+        raise SystemExit(f"error: --resume: {s.last_path} was trained on {s.run['train_windows']} training windows; "
+                         f"--dataset {s.run['dataset']} now has {n}: the data changed, the run cannot continue")
+
+
+def refuse(message):
+    """A flag refused once the checkpoint or the data it names is read: one line on stderr and exit code 2, as
+    argparse's own errors."""
+    print(f"error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def schedule(cfg, steps_per_epoch):
+    """(total steps, the step from which the rate is halved): "halving the learning rate after 20 [of 30] epochs",
+    i.e. after two thirds of the steps; MOVIN never ("We do not utilize learning rate scheduling when training MOVIN")."""
+    total = max(1, int(round(cfg.epochs * steps_per_epoch)))
+    return total, total if cfg.model == "movin" else int(total * 2 / 3)
 
 
 def setup(s, ckpt, model):
@@ -556,10 +774,7 @@ def setup(s, ckpt, model):
     a resumed run is exact; every process draws the same `gen` stream, the whole batch's (Point2Pose.loss's rows)."""
     cfg, s.B = s.cfg, s.cfg.batch_size
     s.steps_per_epoch = max(1, len(s.train_ds) // s.B)  # the last partial batch of an epoch is dropped
-    s.total_steps = max(1, int(round(cfg.epochs * s.steps_per_epoch)))
-    s.decay_step = int(s.total_steps * 2 / 3)  # "halving the learning rate after 20 [of 30] epochs"
-    if cfg.model == "movin":  # "We do not utilize learning rate scheduling when training MOVIN"
-        s.decay_step = s.total_steps
+    s.total_steps, s.decay_step = schedule(cfg, s.steps_per_epoch)
     if ckpt is None:
         torch.manual_seed(s.run["seed"])
         model = build_model(cfg)
@@ -568,12 +783,8 @@ def setup(s, ckpt, model):
     s.gen = torch.Generator(s.device).manual_seed(s.run["seed"])
     s.step, s.metrics = 0, {"best_val_mpjpe": math.inf}
     if ckpt is not None:
-        s.optimizer.load_state_dict(ckpt["optimizer"])
-        s.gen.set_state(ckpt["rng"]["generator"])
-        torch.set_rng_state(ckpt["rng"]["torch"])
-        if s.device.startswith("cuda") and "cuda" in ckpt["rng"]:
-            torch.cuda.set_rng_state(ckpt["rng"]["cuda"])
-        s.step, s.metrics = ckpt["step"], dict(ckpt["metrics"])
+        restore(s, ckpt)
+        check_longer(s, ckpt)
         print(f"resumed {s.last_path} at step {s.step}")
     s.ddp, s.rows = None, None
     if s.world > 1:  # each process runs the model on its B / K rows; DDP averages the gradients
@@ -583,25 +794,60 @@ def setup(s, ckpt, model):
                                         static_graph=True)  # static: the ablations leave parts unused
         print(f"torchrun: {s.world} processes ({dist.get_backend()}), each runs {b} rows of every batch of {s.B}")
     n_params = sum(p.numel() for p in s.model.parameters())
-    schedule = f"halved at step {s.decay_step}" if s.decay_step < s.total_steps else "constant"
+    lr_schedule = f"halved at step {s.decay_step}" if s.decay_step < s.total_steps else "constant"
     print(f"model: {model_name(cfg)}, {n_params / 1e6:.2f}M parameters; {s.total_steps} steps "
-          f"({cfg.epochs} epochs of {s.steps_per_epoch}), lr {cfg.lr:g} {schedule}")
+          f"({cfg.epochs} epochs of {s.steps_per_epoch}), lr {cfg.lr:g} {lr_schedule}")
     print(f"baselines on the validation windows: repeat last frame {s.ref['repeat_last_mpjpe']:.1f} mm"
           + (f", constant velocity {s.ref['const_vel_mpjpe']:.1f} mm" if "const_vel_mpjpe" in s.ref else ""))
 
 
+def restore(s, ckpt):
+    """The step, metrics, AdamW's state and the two random streams from last.pt; one line where they do not fit this
+    run's model (a hand-edited file, or one whose entries were swapped), instead of a traceback at the first step."""
+    try:
+        s.optimizer.load_state_dict(ckpt["optimizer"])
+        for p, state in s.optimizer.state.items():
+            if any(not torch.is_tensor(state.get(k)) or state[k].shape != p.shape for k in ("exp_avg", "exp_avg_sq")):
+                raise ValueError("its AdamW moments do not have the weights' shapes")
+        s.gen.set_state(ckpt["rng"]["generator"])
+        torch.set_rng_state(ckpt["rng"]["torch"])
+        if s.device.startswith("cuda") and "cuda" in ckpt["rng"]:
+            torch.cuda.set_rng_state(ckpt["rng"]["cuda"])
+    except (ValueError, RuntimeError, TypeError, KeyError) as e:
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
+        raise SystemExit(f"error: --resume: {s.last_path}: its optimizer or RNG state does not fit the run ({first})")
+    s.step, s.metrics = ckpt["step"], dict(ckpt["metrics"])
+    s.saved = s.step
+
+
+def check_longer(s, ckpt):
+    """--epochs may grow on a resume while the run has not passed the step at which its rate was halved: the resumed
+    run is then, step for step, the longer run. Past it, the halving would move behind steps already trained at
+    half the rate: refused. A step beyond the run's end (a file from other data) is refused too."""
+    old_total, old_decay = schedule(dataclasses.replace(s.cfg, epochs=ckpt["config"]["epochs"]), s.steps_per_epoch)
+    if s.step > s.total_steps:
+        raise SystemExit(f"error: --resume: {s.last_path} is at step {s.step}, past the run's {s.total_steps} steps")
+    if s.step > old_decay and s.decay_step != old_decay:
+        refuse(f"--resume: --epochs {s.cfg.epochs} would halve the rate at step {s.decay_step}, not {old_decay}, but "
+               f"{s.last_path} is at step {s.step}, past the halving; train longer as a new run (--overwrite or "
+               "another --out)")
+
+
 def open_log(s, resumed):
-    """log.jsonl: one line per loss record / validation; on resume, what came after the checkpoint is dropped.
-    A new run (--overwrite) removes the old run's checkpoints, so best.pt is never an older run's. Rank 0 only."""
-    s.log_file = None
-    if s.rank > 0:
-        return
+    """log.jsonl: one line per loss record / validation; on resume, what came after the checkpoint is dropped. The
+    kept lines are written atomically, so a full disk keeps the old file; then the log is appended to. A new run
+    (--overwrite) removes the old run's checkpoints after that, so best.pt is never an older run's. Rank 0 only."""
     old = read_log(s.log_path, s.step) if resumed else []
+    try:
+        with data.atomic_output(s.log_path) as tmp, open(tmp, "w") as f:
+            f.writelines(old)
+        s.log_file = open(s.log_path, "a")
+    except OSError as e:
+        raise SystemExit(f"error: could not write {s.log_path} ({e.strerror or e}); the files in {s.args.out} are "
+                         "as they were")
     for path in (s.last_path, s.best_path) if not resumed else ():
         if os.path.exists(path):
             os.remove(path)
-    s.log_file = open(s.log_path, "w")
-    s.log_file.writelines(old)
 
 
 def log(s, rec):
@@ -635,27 +881,34 @@ def checkpoint(s, path):
                     **({"cuda": torch.cuda.get_rng_state()} if s.device.startswith("cuda") else {})}})
     except CheckpointError as e:
         raise SystemExit(f"error: {e}")
+    if path == s.last_path:
+        s.saved = s.step
 
 
 def evaluate(s):
     """Validation at s.step, then last.pt (and best.pt when it is the best so far). Under torchrun rank 0 does
-    both while the others wait at a barrier."""
-    if s.rank == 0:
-        t_val, ref = time.time(), s.ref
-        e = validate(s.model, s.val, seed=s.run["seed"] + 1)
-        val_mpjpe, val_ang = e["mpjpe"], e["angular"]
-        s.metrics.update(val_mpjpe=val_mpjpe, val_angular=val_ang, val_step=s.step, **ref)
-        better = val_mpjpe < s.metrics["best_val_mpjpe"]
-        if better:
-            s.metrics["best_val_mpjpe"], s.metrics["best_step"] = val_mpjpe, s.step
-        say(s, f"val step {s.step}: MPJPE {val_mpjpe:.1f} mm, angular error {val_ang:.2f} deg "
-               f"(repeat last {ref['repeat_last_mpjpe']:.1f} mm; gt history, {s.n_val} val windows, "
-               f"{time.time() - t_val:.1f}s){' *best' if better else ''}")
-        log(s, {"step": s.step, "val_mpjpe": val_mpjpe, "val_angular": val_ang})
-        checkpoint(s, s.last_path)
-        if better:
-            checkpoint(s, s.best_path)
-    barrier(s)
+    both while the others wait (`together`)."""
+    with together(s):
+        if s.rank == 0:
+            evaluate_here(s)
+
+
+def evaluate_here(s):
+    """`evaluate` in the process that validates and writes: the val line, its log record, the checkpoints."""
+    t_val, ref = time.time(), s.ref
+    e = validate(s.model, s.val, seed=s.run["seed"] + 1)
+    val_mpjpe, val_ang = e["mpjpe"], e["angular"]
+    s.metrics.update(val_mpjpe=val_mpjpe, val_angular=val_ang, val_step=s.step, **ref)
+    better = val_mpjpe < s.metrics["best_val_mpjpe"]
+    if better:
+        s.metrics["best_val_mpjpe"], s.metrics["best_step"] = val_mpjpe, s.step
+    say(s, f"val step {s.step}: MPJPE {val_mpjpe:.1f} mm, angular error {val_ang:.2f} deg "
+           f"(repeat last {ref['repeat_last_mpjpe']:.1f} mm; gt history, {s.n_val} val windows, "
+           f"{time.time() - t_val:.1f}s){' *best' if better else ''}")
+    log(s, {"step": s.step, "val_mpjpe": val_mpjpe, "val_angular": val_ang})
+    checkpoint(s, s.last_path)
+    if better:
+        checkpoint(s, s.best_path)
 
 
 def non_finite(s, what):
@@ -736,12 +989,14 @@ def after_step(s, loss, interrupted):
         s.metrics["loss"], stop = read_loss(s, loss, interrupted)
     s.progress.update(1, info=step_info(s))
     if logs:
-        log(s, {"step": step, "epoch": step / s.steps_per_epoch, "loss": s.metrics["loss"], "lr": s.lr})
+        with together(s):
+            log(s, {"step": step, "epoch": step / s.steps_per_epoch, "loss": s.metrics["loss"], "lr": s.lr})
     if evals:
         evaluate(s)
     if stop or step == args.stop_after:
-        checkpoint(s, s.last_path)
-        barrier(s)
+        with together(s):
+            checkpoint(s, s.last_path)
+        s.interrupted = stop
         return True
     return False
 
@@ -768,16 +1023,62 @@ def train_loop(s):
         signal.signal(signal.SIGINT, previous_handler)
         s.progress.close(info=step_info(s))
         s.progress = None
+    if stopped and s.interrupted:
+        interrupted_exit(s)
     if stopped:
         print(f"stopped at step {s.step}/{s.total_steps}; saved {s.last_path} (continue with --resume --out {s.args.out})")
     else:
         print(f"done: {s.step} steps in {fmt_time(time.time() - s.t_start)}; best val MPJPE "
               f"{s.metrics['best_val_mpjpe']:.1f} mm at step {s.metrics.get('best_step')}; {s.best_path}")
-        log(s, {"step": s.step, "done": True})  # a finished run: sample.py --table --train does not resume it
+        with together(s):
+            log(s, {"step": s.step, "done": True})  # a finished run: sample.py --table --train does not resume it
     return s.metrics
 
 
+def interrupted_exit(s):
+    """Ctrl-C's one line (on stderr) and exit code 130: where the run was and what OUT/last.pt holds now. A first
+    Ctrl-C in training saves last.pt after the step in flight; a second one, or one before the first step (the data
+    build, the setup), leaves the last saved last.pt as it is; --resume continues from it exactly."""
+    if __name__ == "__main__":  # the run ends here: a repeated Ctrl-C while Python exits is ignored
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    started = s.start_step is not None and s.step != s.start_step
+    more = f" (continue with --resume --out {s.args.out})"
+    if s.saved is None and s.log_file is not None and s.rank == 0 and not s.args.resume:
+        s.log_file.close()  # a new run with no checkpoint yet leaves no log.jsonl: OUT can be given again as it is
+        s.log_file = None
+        os.remove(s.log_path)
+    if s.saved is None:
+        line = f"interrupted {f'at step {s.step}' if started else 'before the first step'}: nothing saved"
+    elif not started:
+        line = f"interrupted before the first step: {s.last_path} is kept, at step {s.saved}{more}"
+    elif s.saved == s.step:
+        line = f"interrupted at step {s.step}: saved {s.last_path}{more}"
+    else:
+        line = f"interrupted at step {s.step}, before it was saved: {s.last_path} holds step {s.saved}{more}"
+    print(line, file=sys.stderr, flush=True)
+    raise SystemExit(130)
+
+
 def main(argv=None):
+    """python train.py [flags] (`cli`). Under torchrun (WORLD_SIZE > 1) rank 0 alone prints, and a failure ends every
+    process with the same exit code and without a traceback (`leave`)."""
+    if signal.getsignal(signal.SIGINT) is _interrupted_while_loading:  # from here on Ctrl-C is KeyboardInterrupt
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    if int(os.environ.get("WORLD_SIZE", "1")) == 1:
+        return cli(argv)
+    quiet = open(os.devnull, "w") if int(os.environ.get("RANK", "0")) > 0 else None
+    with contextlib.redirect_stdout(quiet or sys.stdout), contextlib.redirect_stderr(quiet or sys.stderr):
+        try:
+            return cli(argv)
+        except SystemExit as e:
+            if exit_code(e):
+                leave(e)
+            raise
+
+
+def cli(argv):
+    """The flags, their checks that need nothing read, then run_training. Exit codes: 2 for a flag refused, 1 for a
+    run that failed, 130 for Ctrl-C; each with one line."""
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.resume and args.overwrite:
@@ -788,41 +1089,52 @@ def main(argv=None):
         parser.error("--bench times one process; run it without torchrun")
     if args.threads:
         torch.set_num_threads(args.threads)
-    if int(os.environ.get("RANK", "0")) > 0:  # under torchrun rank 0 alone prints (errors still reach stderr)
-        with open(os.devnull, "w") as quiet, contextlib.redirect_stdout(quiet):
-            return run_training(parser, args)
     return run_training(parser, args)
 
 
 def run_training(parser, args):
-    """main after the flags: the config, then --dry-run, --bench, or setup and the training loop."""
-    device = resolve_device(args.device)
-    cfg, run, ckpt, model, explicit = configure(parser, args)
-    print("config:\n" + "\n".join(f"  {k} = {v}" for k, v in dataclasses.asdict(cfg).items()))
-    print("run: " + ", ".join(f"{k}={v}" for k, v in run.items()) + f", device={device}, out={args.out}")
-    if args.dry_run:
-        return cfg
-    if args.bench:
-        return bench(cfg, device, args.bench_steps, args.peak_size, args.profile)
-    rank, world, device = init_distributed(device, cfg.batch_size)
-    s = types.SimpleNamespace(args=args, cfg=cfg, run=run, device=device, rank=rank, world=world,
-                              **{f"{n}_path": os.path.join(args.out, f"{n}.{e}")
-                                 for n, e in (("last", "pt"), ("best", "pt"), ("log", "jsonl"))})
+    """cli after the flags: `start`, then --dry-run's or --bench's result or the training loop. A Ctrl-C anywhere
+    is one line and exit code 130 (`interrupted_exit`)."""
+    s = types.SimpleNamespace(args=args, rank=0, world=1, saved=None, step=None, start_step=None, progress=None,
+                              log_file=None, **{f"{n}_path": os.path.join(args.out, f"{n}.{e}")
+                                                for n, e in (("last", "pt"), ("best", "pt"), ("log", "jsonl"))})
     try:
-        if rank == 0:
-            check_out(args.out, args.resume, args.overwrite)
-        load_data(s, explicit, ckpt)
-        setup(s, ckpt, model)
-        open_log(s, resumed=ckpt is not None)
-        return train_loop(s)
+        ready = start(s, parser)
+        result = train_loop(s) if ready is True else ready
+    except KeyboardInterrupt:
+        interrupted_exit(s)
     finally:
-        if getattr(s, "log_file", None) is not None:
-            try:
+        if s.log_file is not None:
+            with contextlib.suppress(OSError):  # a write that failed was reported already
                 s.log_file.close()
-            except OSError:  # the write that failed was reported already
-                pass
-        if world > 1:
-            dist.destroy_process_group()
+    if dist.is_initialized():  # after a failure the group stays up: `leave` agrees on the exit code through it
+        dist.barrier()  # every process done with its collectives: destroying the group under a peer's aborts it
+        dist.destroy_process_group()
+    return result
+
+
+def start(s, parser):
+    """The config (printed), then --dry-run's config or --bench's numbers, or: the checks that read nothing big
+    (--out, --data-root), the process group under torchrun, the data, the model and log.jsonl; True then."""
+    args, device = s.args, resolve_device(s.args.device)
+    s.cfg, s.run, ckpt, model, explicit = configure(parser, args)
+    s.saved = ckpt["step"] if ckpt is not None else None
+    print("config:\n" + "\n".join(f"  {k} = {v}" for k, v in dataclasses.asdict(s.cfg).items()))
+    print("run: " + ", ".join(f"{k}={v}" for k, v in s.run.items()) + f", device={device}, out={args.out}")
+    if args.dry_run:
+        return s.cfg
+    if args.bench:
+        return bench(s.cfg, device, args.bench_steps, args.peak_size, args.profile)
+    check_out(args.out, args.resume, args.overwrite)
+    check_space(args.out, s.cfg, model)
+    check_data_root(args.data_root, s.run)
+    s.rank, s.world, s.device = init_distributed(device, s.cfg.batch_size)
+    load_data(s, explicit, ckpt)
+    setup(s, ckpt, model)
+    with together(s):
+        if s.rank == 0:
+            open_log(s, resumed=ckpt is not None)
+    return True
 
 
 if __name__ == "__main__":
