@@ -1817,6 +1817,15 @@ def number(lo=None, hi=None, integer=True, open_lo=False):
 POSITIVE, NONNEGATIVE = number(1), number(0)
 
 
+def boolean(s):
+    """argparse type= of a BOOL flag: true / false (also 1 / 0, yes / no, on / off)."""
+    if s.lower() in ("1", "true", "yes", "on"):
+        return True
+    if s.lower() in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true or false, got {s!r}")
+
+
 def fmt_time(s):
     """Seconds as 4m05s, or 1h02m past an hour (progress lines and ETAs)."""
     s = int(max(s, 0))

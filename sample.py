@@ -838,14 +838,6 @@ def plot_drift(ev, baseline, args):
 # the command line
 
 
-def _bool(s):
-    if s.lower() in ("1", "true", "yes", "on"):
-        return True
-    if s.lower() in ("0", "false", "no", "off"):
-        return False
-    raise argparse.ArgumentTypeError(f"expected true or false, got {s!r}")
-
-
 def _protocol_flags(p):
     p.add_argument("--history", default="gt", choices=("gt", "ar"),
                    help="previous frames: ground truth (tab:cmp_baselines) or own predictions (tab:cmp_baselines_ar)")
@@ -872,7 +864,7 @@ def _data_flags(p):
     p.add_argument("--dataset", default=None, help="toy or npz:[TRAIN.npz,]TEST.npz (default: the checkpoint's)")
     p.add_argument("--data-size", default=None, choices=("tiny", "default", "full"), help="toy data size (default: the checkpoint's)")
     p.add_argument("--data-root", default="data_cache", help="cache folder of the toy data (default: data_cache)")
-    p.add_argument("--gpc", type=_bool, nargs="?", const=True, default=None, metavar="BOOL",
+    p.add_argument("--gpc", type=data.boolean, nargs="?", const=True, default=None, metavar="BOOL",
                    help="filter the test clouds with GPC (sec:supp_gpc) before FPS (default: as the checkpoint trained)")
 
 

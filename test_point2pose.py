@@ -2652,9 +2652,11 @@ def test_torchrun_failures_are_one_line_from_rank_0_and_one_exit_code(trained, d
     assert _files(trained) == before and (case == "run in --out" or not _files(out))
 
 
-def test_a_read_only_or_full_out_or_data_root_is_one_line_before_the_data_loads(tmp_path, capsys, monkeypatch):
+def test_a_read_only_or_full_out_or_data_root_is_one_line_before_the_data_loads(tmp_path, capsys, monkeypatch,
+                                                                                  data_root):
     real_probe = data.probe_dir
-    for flag, where in (("--out", tmp_path / "ro_out"), ("--data-root", tmp_path / "ro_cache")):
+    for flag, where, line in (("--out", tmp_path / "ro_out", "--out {} is not a writable directory"),
+                              ("--data-root", tmp_path / "ro_cache", "cannot write the cache in {}")):
         def read_only(d):  # as root, chmod 0o555 does not stop a write: the probe meets EROFS instead
             if os.path.realpath(d) == os.path.realpath(where):
                 raise OSError(30, "Read-only file system")
@@ -2663,12 +2665,17 @@ def test_a_read_only_or_full_out_or_data_root_is_one_line_before_the_data_loads(
         args = {"--out": tmp_path / "out", "--data-root": tmp_path / "cache", flag: where}
         code, err = run_main(train, capsys, *itertools.chain(*args.items()), "--data-size", "tiny", *TINY)
         assert code == 1 and not (tmp_path / "cache").exists() and not _files(tmp_path)
-        one_line(err, f"{flag} {where} is not a writable directory (Read-only file system)")
+        one_line(err, line.format(where) + " (Read-only file system)")
     monkeypatch.setattr(data, "probe_dir", real_probe)
     monkeypatch.setattr(shutil, "disk_usage", lambda d: types.SimpleNamespace(total=10 ** 9, used=10 ** 9, free=1000))
     code, err = run_main(train, capsys, "--out", tmp_path / "out", "--data-root", tmp_path / "cache", *TINY)
     assert code == 1 and not (tmp_path / "cache").exists() and not _files(tmp_path)
     one_line(err, f"--out {tmp_path / 'out'} has 0.00 MB free; the run's checkpoints need about")
+    monkeypatch.undo()
+    train.main(train_args(tmp_path / "rw", data_root, "--stop-after", "1"))   # the cache now holds all a run needs
+    where = data_root                                 # read_only's folder now: read-only, with nothing to write
+    monkeypatch.setattr(data, "probe_dir", read_only)
+    train.main(train_args(tmp_path / "ro_ok", data_root, "--stop-after", "1"))   # it trains
 
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root ignores the permissions of a read-only folder")
@@ -2676,7 +2683,7 @@ def test_a_chmod_read_only_data_root_is_one_line(tmp_path, capsys):
     (tmp_path / "cache").mkdir(mode=0o555)
     code, err = run_main(train, capsys, "--out", tmp_path / "out", "--data-root", tmp_path / "cache", *TINY)
     assert code == 1 and not os.listdir(tmp_path / "cache")
-    one_line(err, "is not a writable directory (Permission denied)")
+    one_line(err, "cannot write the cache in")
 
 
 @pytest.mark.slow

@@ -173,15 +173,6 @@ def training_history(model, points, history, target, generator):
 RUN_FILES = ("last.pt", "best.pt", "log.jsonl")  # what makes a directory a run's (--resume / --overwrite)
 
 
-def _bool(s):
-    """argparse type= of a BOOL flag: true / false (also 1 / 0, yes / no, on / off)."""
-    if s.lower() in ("1", "true", "yes", "on"):
-        return True
-    if s.lower() in ("0", "false", "no", "off"):
-        return False
-    raise argparse.ArgumentTypeError(f"expected true or false, got {s!r}")
-
-
 def _int_tuple(s):
     """argparse type= of --parents: comma-separated integers."""
     try:
@@ -205,7 +196,7 @@ def add_config_flags(parser):
         kw = dict(dest=f.name, default=argparse.SUPPRESS,
                   help=f"{m.get('help', f.name)} (default: {default}{'; ' + allowed if allowed else ''})")
         if isinstance(default, bool):  # --no-global sets True, --no-global=false sets False
-            kw.update(nargs="?", const=True, type=_bool, metavar="BOOL")
+            kw.update(nargs="?", const=True, type=data.boolean, metavar="BOOL")
         elif isinstance(default, tuple):
             kw.update(type=_int_tuple, metavar="I,J,...")
             kw["help"] += "; write --parents=-1,0,... since the list starts with '-'"
@@ -567,18 +558,6 @@ def check_out(out, resume, overwrite):
         data.probe_dir(out)
     except OSError as e:
         raise SystemExit(f"error: --out {out} is not a writable directory ({e.strerror or e})")
-
-
-def check_data_root(root, run):
-    """The toy set is built into --data-root on first use and its FPS results are cached there for each N: a folder
-    that cannot be written is refused before anything is built (npz data caches nothing)."""
-    if run["dataset"] != "toy":
-        return
-    try:
-        data.probe_dir(root)
-    except OSError as e:
-        raise SystemExit(f"error: --data-root {root} is not a writable directory ({e.strerror or e}); the toy set "
-                         "and its FPS caches are written there")
 
 
 def check_space(out, cfg, model):
@@ -1127,7 +1106,6 @@ def start(s, parser):
         return bench(s.cfg, device, args.bench_steps, args.peak_size, args.profile)
     check_out(args.out, args.resume, args.overwrite)
     check_space(args.out, s.cfg, model)
-    check_data_root(args.data_root, s.run)
     s.rank, s.world, s.device = init_distributed(device, s.cfg.batch_size)
     load_data(s, explicit, ckpt)
     setup(s, ckpt, model)
