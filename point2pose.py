@@ -610,9 +610,7 @@ class Point2Pose(nn.Module):
         i = torch.randint(lo, hi, (B,), generator=generator, device=target.device)
         return pose_loss(self.denoise(self.perturb(target, i, generator)[rows], f_px, i[rows]), target[rows])
 
-    def forward(self, *args, **kwargs):
-        """`loss`: DistributedDataParallel runs a module's forward, so under torchrun train.py calls the loss so."""
-        return self.loss(*args, **kwargs)
+    forward = loss  # DistributedDataParallel runs a module's forward: under torchrun train.py calls the loss so
 
     @torch.inference_mode()
     def sample(self, points, history, method=None, generator=None, steps=None):
@@ -751,7 +749,6 @@ class Movin(nn.Module):
             nn.init.uniform_(W, -W.shape[1] ** -0.5, W.shape[1] ** -0.5)
 
     check_inputs = Point2Pose.check_inputs
-    forward = Point2Pose.forward
 
     def encode(self, points, history):
         """The condition c (B, 2 d) from P (B, T, N, 3) and the previous pose X_(t-1) = history[:, -1]."""
@@ -795,6 +792,8 @@ class Movin(nn.Module):
         """L = reconstruction + beta KL (the negative ELBO with a weighted KL). Returns a scalar."""
         rec, kl = self.terms(points, history, target, generator, rows, check_finite)
         return rec + self.cfg.beta * kl
+
+    forward = loss
 
     @torch.no_grad()
     def sample(self, points, history, method=None, generator=None, steps=None):
