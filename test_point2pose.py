@@ -2753,3 +2753,28 @@ def test_a_real_ctrl_c_twice_ends_train_py_with_one_line_and_no_traceback(tmp_pa
     _, err = p.communicate(timeout=120)
     assert p.returncode == 130, err
     _train_one_line(err, "interrupted at step ")
+
+
+# ---- bad input: the streaming tracker
+
+def test_the_tracker_refuses_what_it_cannot_do_right_in_one_line():
+    model = Point2Pose(Point2PoseConfig(**{**SMALL, "N": 64, "I": 2})).eval()
+    for kw, message in ((dict(frames=0), r"frames must be an integer in \[2, T=4\], got 0"),
+                        (dict(n_points=0), r"n_points must be an integer >= max\(G, M\) = 16, got 0"),
+                        (dict(method="dm"), r"method must be the model's own, 'cfm', got 'dm'"),
+                        (dict(steps=3), r"steps must be an integer in \[1, I=2\], got 3"),
+                        (dict(batch=0), r"batch must be an integer >= 1, got 0")):
+        with pytest.raises(ValueError, match="^" + message + "$"):
+            point2pose.Point2PoseTracker(model, **kw)
+    movin = point2pose.Movin(Point2PoseConfig(N=64, **MOVIN_SMALL))
+    with pytest.raises(ValueError, match="^MOVIN samples in one pass: steps must be None, got 2$"):
+        point2pose.Point2PoseTracker(movin, steps=2)
+    tracker = point2pose.Point2PoseTracker(model, generator=torch.Generator().manual_seed(0))
+    body = torch.randn(300, 3, generator=torch.Generator().manual_seed(1)) * 0.3 + 2   # metres: a body's size
+    for cloud, unit in ((body * 1000, "millimetres?"), (torch.full((300, 3), 2.0), "no body in it")):
+        with pytest.raises(ValueError, match=r"^a cloud spans .* the tracker takes clouds in metres holding a body \("
+                                             + unit.replace("?", r"\?") + r"\)$"):
+            tracker.step(cloud)
+    with pytest.raises(ValueError, match=r"^got 0 clouds for streams \[\] of a tracker of batch 1$"):
+        tracker.step([], streams=[])
+    assert tracker.step(body)[0].shape == (24, 9)                          # the refusals changed nothing
