@@ -1010,7 +1010,7 @@ def train_loop(s):
         print(f"done: {s.step} steps in {fmt_time(time.time() - s.t_start)}; best val MPJPE "
               f"{s.metrics['best_val_mpjpe']:.1f} mm at step {s.metrics.get('best_step')}; {s.best_path}")
         with together(s):
-            log(s, {"step": s.step, "done": True})  # a finished run: sample.py --table --train does not resume it
+            log(s, {"step": s.step, "done": True})  # the run finished (read_log drops it on a resume)
     return s.metrics
 
 
