@@ -149,11 +149,9 @@ ACTIONS = ("t_pose", "a_pose", "attention", "walking_in_place", "throwing", "upp
            "boxing", "sit_to_stand", "jump_rotate_180", "leg_gymnastics", "side_gymnastics", "back_gymnastics",
            "jumping_gymnastics", "double_arm_leg_gymnastics", "running_straight", "running_circle",
            "boxing_while_running")
-FAMILIES = ACTIONS + ("free_motion",)
 # the unseen-action protocol: training and validation never see these six; each has a relative that is seen
 UNSEEN_ACTIONS = ("attention", "throwing", "sit_to_stand", "side_gymnastics", "running_circle",
                   "boxing_while_running")
-SEEN_FAMILIES = tuple(a for a in FAMILIES if a not in UNSEEN_ACTIONS)
 FPS_HZ = 30
 
 # joint limits (rx, ry, rz) for the left side, mirrored for the right; root, collar, shoulder, wrist free,
@@ -183,7 +181,7 @@ _ARMS = [13, 14, 16, 17, 18, 19, 20, 21, 22, 23]
 _LEGS = [1, 2, 4, 5, 7, 8, 10, 11]
 # families whose arms may move on their own in a take (the others are defined by what the arms do)
 _FREE_ARMS = ("walking_in_place", "kick", "sit_to_stand", "jump_rotate_180", "leg_gymnastics", "running_straight",
-              "running_circle")
+              "running_circle", "kneel", "jogging", "walk_back_side")
 
 
 def _bump(u, a, b):
@@ -408,6 +406,161 @@ def free_motion(m):
         m.yaw += rng.uniform(0, 1.5) * smooth_noise(rng, t, 1, 0.1, 0.5)[:, 0]    # turns on the spot
 
 
+# -----------------------------------------------------------------------------
+# motions real people make that tab:actions lacks (not in the paper): fast spins and spin kicks, kneeling,
+# reaching to the floor, deep squats and lunges, jogging on curved paths with reversals, walking backwards or
+# sideways, hops and jumps with arm swings, and dance mixing them. Seen families: training takes use them.
+
+def _smoothstep(s):
+    s = np.clip(s, 0, 1)
+    return s * s * (3 - 2 * s)
+
+
+def _spin_turns(m, rate=1.05):
+    """Bursts of one or two turns on the spot; returns the bump (F,) that is 1 mid-turn. The turn's peak rate is
+    `rate` turns per unit of the action's clock, so at the fastest tempo (1.4x) at most about 1.5 turns a second."""
+    n, d = m.rng.choice([1, 2]), m.rng.choice([-1, 1])
+    w = 1.5 * n / rate                                              # a smoothstep's peak slope is 1.5 / width
+    P = w + m.rng.uniform(0.4, 1.2)                                 # then a pause
+    u = m.t % P
+    m.yaw += d * 2 * np.pi * n * (np.floor(m.t / P) + _smoothstep(u / w))
+    return _bump(u, 0, w)
+
+
+def spin(m):
+    """Turns on the spot, arms pulled in while turning; in some takes the free leg kicks out mid-turn (a spin kick)."""
+    on = _spin_turns(m, rate=0.85 if m.rng.random() < 0.4 else 1.05)
+    m.both("shoulder", rx=-0.5 * on, ry=1.35 - 0.3 * on), m.both("elbow", rz=-0.2 - 1.6 * on)
+    m.both("knee", rx=0.15 + 0.15 * on), m.spine(rx=0.1 * on)
+    if m.rng.random() < 0.5:                                        # the spin kick
+        k = _bump(on, 0.3, 1.01) * (on > 0.3)
+        m.side(m.R, "hip", rx=-1.4 * m.amp * k, ry=-0.3 * k), m.side(m.R, "knee", rx=0.5 * k)
+        m.both("shoulder", ry=-0.5 * k), m.spine(rx=-0.3 * k)
+
+
+def kneel(m):
+    """Down onto one knee or both, a hold, and up again; the torso upright or leaning forward, hands on the thigh
+    or reaching forward."""
+    c = _smoothstep(1.6 * np.sin(np.pi * ((0.22 * m.t) % 1.0)))     # 0 standing, 1 kneeling (held)
+    lean = m.rng.uniform(-0.1, 0.7)
+    if m.rng.random() < 0.4:                                        # both knees down, sitting back a little
+        m.both("knee", rx=1.95 * c), m.both("ankle", rx=0.6 * c), m.both("hip", rx=-0.25 * c)
+    else:                                                           # the front foot flat ahead, the back toe down
+        s = m.rng.integers(2)
+        m.side(s, "knee", rx=1.95 * c), m.side(s, "ankle", rx=0.6 * c)
+        m.side(1 - s, "hip", rx=-1.5 * c), m.side(1 - s, "knee", rx=0.95 * c)
+    m.spine(rx=lean * c), m.both("shoulder", rx=-m.rng.uniform(0, 1.2) * c, ry=1.3), m.both("elbow", rz=-0.5 * c)
+
+
+def reach_floor(m):
+    """Bending at the hips and the spine until one hand or both reach toward the floor, knees a little bent, the
+    torso far from upright, then back up."""
+    c = _smoothstep(1.5 * np.sin(np.pi * ((0.3 * m.t) % 1.0))) * (0.8 + 0.2 * min(m.amp, 1.0))
+    m.add(0, rx=1.1 * c)                                            # the pelvis tips forward, the thighs stay
+    m.both("hip", rx=-1.45 * c), m.both("knee", rx=0.75 * c), m.both("ankle", rx=-0.35 * c)
+    m.spine(rx=1.1 * c, rz=m.rng.uniform(-0.4, 0.4) * c)
+    one = m.rng.random() < 0.5
+    m.side(m.R, "shoulder", rx=-1.7 * c, ry=1.45), m.side(m.L, "shoulder", rx=(-0.6 if one else -1.7) * c, ry=1.45)
+
+
+def squat_lunge(m):
+    """Deep squats with the arms forward, or lunges stepping forward with alternating legs."""
+    u = (0.3 * m.t) % 2.0
+    c = _smoothstep(1.4 * np.sin(np.pi * (u % 1.0))) * (0.85 + 0.15 * min(m.amp, 1.0))
+    if m.rng.random() < 0.5:                                        # deep squat: pelvis down to the knees
+        m.both("hip", rx=-1.7 * c, ry=-0.15 * c), m.both("knee", rx=2.2 * c), m.both("ankle", rx=-0.55 * c)
+        m.spine(rx=0.55 * c), m.both("shoulder", rx=-1.3 * c, ry=1.4)
+    else:                                                           # lunge: front knee over the foot, back knee low
+        front = (u >= 1).astype(float)                              # which leg leads, alternating
+        for s, f in ((m.L, 1 - front), (m.R, front)):
+            m.side(s, "hip", rx=(-1.4 * f + 0.45 * (1 - f)) * c), m.side(s, "knee", rx=(1.5 * f + 1.3 * (1 - f)) * c)
+            m.side(s, "ankle", rx=(-0.3 * f + 0.5 * (1 - f)) * c)
+        m.spine(rx=0.1 * c), m.both("shoulder", ry=1.2)
+        m.xy[:, 1] = -0.35 * c                                      # the body moves forward with the lunge
+
+
+def _path(m, v, turn):
+    """A root path at speed v (F,) m/s along a heading that turns at `turn` (F,) rad/s; the body faces it."""
+    dt = np.gradient(m.t) if len(m.t) > 1 else np.ones(1)           # seconds of the action's clock per frame
+    head = np.cumsum(turn * dt)
+    m.yaw += head
+    m.xy += np.cumsum(v[:, None] * dt[:, None] * np.stack([np.sin(head), -np.cos(head)], -1), 0)
+    return head
+
+
+def jogging(m):
+    """Running or jogging along a curved path with reversals (half-turns, quicker than a circle's)."""
+    m.gait(1.3 * W0, 0.8 * m.amp, lean=0.12)
+    P = m.rng.uniform(2.0, 3.5)
+    rev = np.gradient(np.pi * (np.floor(m.t / P) + _smoothstep((m.t % P) / 0.8)), m.t) if len(m.t) > 1 else 0
+    curve = m.rng.uniform(-0.8, 0.8) + 0.6 * smooth_noise(m.rng, m.t, 1, 0.1, 0.4)[:, 0]
+    v = m.rng.uniform(1.2, 2.6) * m.amp * (1 - 0.7 * _bump(m.t % P, 0, 0.8))   # slower through a reversal
+    _path(m, v, curve + m.rng.choice([-1, 1]) * rev)
+
+
+def walk_back_side(m):
+    """Walking backwards, or side-stepping, along the path it faces across."""
+    w, a = 0.8 * W0, m.amp
+    s = np.sin(w * m.t)
+    if m.rng.random() < 0.5:                                        # backwards: the swing leg reaches behind
+        for k, sg in ((m.L, 1), (m.R, -1)):
+            m.side(k, "hip", rx=0.35 * a * np.clip(sg * s, 0, 1) - 0.15), m.side(k, "knee", rx=0.8 * a * np.clip(sg * s, 0, 1) + 0.1)
+            m.side(k, "shoulder", rx=-0.25 * a * sg * s, ry=1.35)
+        m.spine(rx=0.1)
+        m.xy[:, 1] = 0.5 * a * (m.t - m.t[0])                       # +y: behind the facing direction
+    else:                                                           # side steps: abduct, then close
+        m.side(m.L, "hip", ry=-0.35 * a * np.clip(s, 0, 1)), m.side(m.R, "hip", ry=-0.35 * a * np.clip(-s, 0, 1))
+        m.both("knee", rx=0.15 + 0.2 * np.abs(s)), m.both("shoulder", ry=1.3 - 0.3 * np.abs(s))
+        m.xy[:, 0] = m.rng.choice([-1, 1]) * 0.45 * a * (m.t - m.t[0])
+    m.both("elbow", rz=-0.3)
+
+
+def hop_jump(m):
+    """Jumps on both feet or hops on one, in place or forward, arms swinging back in the crouch and up at take-off."""
+    P = m.rng.uniform(0.8, 1.3)
+    u = (m.t % P) / P
+    crouch, fly = _bump(u, 0.0, 0.45), np.clip((u - 0.4) / 0.45, 0, 1)
+    one = m.rng.random() < 0.35
+    legs = (m.L,) if one else (m.L, m.R)
+    for k in legs:
+        m.side(k, "hip", rx=-0.8 * crouch), m.side(k, "knee", rx=1.3 * crouch), m.side(k, "ankle", rx=-0.3 * crouch)
+    if one:                                                         # the other leg held up behind
+        m.side(m.R, "hip", rx=-0.3), m.side(m.R, "knee", rx=1.4)
+    swing = 0.9 * crouch - 1.6 * _bump(u, 0.35, 0.85)
+    m.both("shoulder", rx=swing * m.amp, ry=1.3), m.spine(rx=0.35 * crouch)
+    m.lift += (0.12 if one else 0.28) * m.amp * np.sin(np.pi * fly) * (fly > 0) * (fly < 1)
+    if m.rng.random() < 0.5:
+        m.xy[:, 1] = -0.5 * (m.t - m.t[0])                          # hopping forward
+
+
+def dance(m):
+    """A mix: a bounce, hip sway and side steps, arms waving through their whole range, and now and then a spin
+    or a lunge, each take its own draw of them."""
+    t, rng = m.t, m.rng
+    b = 2 * W0 * rng.uniform(0.8, 1.2)
+    m.both("knee", rx=0.2 + 0.25 * (0.5 + 0.5 * np.sin(b * t))), m.both("hip", rx=-0.15 * (0.5 + 0.5 * np.sin(b * t)))
+    m.add(0, ry=0.15 * np.sin(b / 2 * t)), m.spine(ry=-0.3 * np.sin(b / 2 * t), rz=0.4 * smooth_noise(rng, t, 1)[:, 0])
+    m.xy[:, 0] = 0.25 * np.sin(b / 4 * t)
+    u = smooth_noise(rng, t, J * 3, 0.3, 1.5).reshape(-1, J, 3)
+    m.A[:, _ARMS] += _free_angles(u)[:, _ARMS]
+    if rng.random() < 0.5:
+        on = _spin_turns(m, 1.0)
+        m.A[:, _ARMS] *= (1 - 0.6 * on)[:, None, None]
+    elif rng.random() < 0.5:
+        c = _bump(t % 3.0, 1.5, 3.0)
+        m.side(m.L, "hip", rx=-1.2 * c), m.side(m.L, "knee", rx=1.3 * c), m.side(m.R, "hip", rx=0.4 * c)
+        m.side(m.R, "knee", rx=1.0 * c)
+
+
+EXTRA_MOTIONS = {"spin": spin, "kneel": kneel, "reach_floor": reach_floor, "squat_lunge": squat_lunge,
+                 "jogging": jogging, "walk_back_side": walk_back_side, "hop_jump": hop_jump, "dance": dance}
+EXTRA_FAMILIES = tuple(EXTRA_MOTIONS)
+FAMILIES = ACTIONS + ("free_motion",) + EXTRA_FAMILIES
+SEEN_FAMILIES = tuple(a for a in FAMILIES if a not in UNSEEN_ACTIONS)
+FLIGHT = ("jump_rotate_180", "jumping_gymnastics", "running_straight", "running_circle", "boxing_while_running",
+          "jogging", "hop_jump")                                    # the families whose body leaves the floor
+
+
 MOTIONS = {"t_pose": _static(0.0), "a_pose": _static(0.75), "attention": _static(1.45),
            "walking_in_place": walking_in_place, "throwing": throwing,
            "upper_body_t_pose_rotate": upper_body_t_pose_rotate, "kick": kick, "boxing": boxing,
@@ -415,13 +568,13 @@ MOTIONS = {"t_pose": _static(0.0), "a_pose": _static(0.75), "attention": _static
            "side_gymnastics": side_gymnastics, "back_gymnastics": back_gymnastics,
            "jumping_gymnastics": jumping_gymnastics, "double_arm_leg_gymnastics": double_arm_leg_gymnastics,
            "running_straight": running_straight, "running_circle": running_circle,
-           "boxing_while_running": lambda m: boxing(m, running=True), "free_motion": free_motion}
+           "boxing_while_running": lambda m: boxing(m, running=True), "free_motion": free_motion, **EXTRA_MOTIONS}
 
 
 def _vary(m, action, rng, sec):
     """A take's own posture (lean, bent knees), stance width, free arms, look-around, turns and steps."""
     m.spine(rx=rng.normal(0, 0.1), ry=rng.normal(0, 0.05))
-    knee = rng.uniform(0, 0.3) * (action != "free_motion")
+    knee = rng.uniform(0, 0.3) * (action not in ("free_motion", "kneel"))   # a kneel sets its own knees
     m.both("knee", rx=knee), m.both("hip", rx=-0.5 * knee, ry=-rng.uniform(-0.05, 0.25)), m.both("ankle", rx=-0.5 * knee)
     if action in _FREE_ARMS and rng.random() < 0.4:                 # arms independent of the legs
         u = smooth_noise(rng, sec, J * 3).reshape(-1, J, 3)
@@ -434,12 +587,11 @@ def _vary(m, action, rng, sec):
         m.xy += rng.uniform(0, 0.4) * smooth_noise(rng, sec, 2, 0.1, 0.5)   # steps about the studio
 
 
-def make_motion(action, subject, take, n_frames, seed=0, vary=True, radius=1.0, fps=FPS_HZ):
-    """Take `take` of an action family by a subject. With vary, the take draws its tempo (0.7-1.4x), amplitude
-    (0.6-1.25x), phase, side (mirrored half the time), posture, stance width, arms (free in some families), turns
-    and steps; its heading is any direction and its path keeps within `radius` metres of the studio's centre.
-    vary=False gives the family's plain form (tempo and amplitude 1, facing -y, in place).
-    Return: local_R (F, J, 3, 3), root_trans (F, 3), joints (F, J, 3) world, global_R (F, J, 3, 3)."""
+def motion_take(action, subject, take, n_frames, seed=0, vary=True, fps=FPS_HZ):
+    """Take `take` of an action family by a subject, before it is placed in the studio: the Take (its angles A not
+    yet clipped to _LIMITS) and the random stream that `place` goes on drawing from. With vary, the take draws its
+    tempo (0.7-1.4x), amplitude (0.6-1.25x), phase, side (mirrored half the time), posture, stance width, arms (free
+    in some families), turns and steps; vary=False gives the family's plain form (tempo and amplitude 1, in place)."""
     rng = np.random.default_rng([seed, subject["sid"], FAMILIES.index(action), take])
     tempo, amp, phase = (rng.uniform(0.7, 1.4), rng.uniform(0.6, 1.25), rng.uniform(0, 10)) if vary else (1, 1, 0)
     sec = np.arange(n_frames) / fps
@@ -454,6 +606,14 @@ def make_motion(action, subject, take, n_frames, seed=0, vary=True, radius=1.0, 
         if rng.random() < 0.5:                                      # the mirror image: left and right swapped
             m.A = m.A[:, [_MIRROR[j] for j in range(J)]] * [1, -1, -1]
             m.xy[:, 0], m.yaw = -m.xy[:, 0], -m.yaw
+    return m, rng
+
+
+def place(m, subject, rng, radius=1.0, vary=True):
+    """A Take in the studio: angles clipped to the joint limits, a heading (any direction with vary, else -y), the
+    path centred and shrunk, where it is long, to keep within `radius` metres of the studio's centre, and the root
+    lifted so that the lowest body point touches the floor (plus the take's lift).
+    Return: local_R (F, J, 3, 3), root_trans (F, 3), joints (F, J, 3) world, global_R (F, J, 3, 3)."""
     A = np.clip(m.A, _LIMITS[..., 0], _LIMITS[..., 1])              # (F, J, 3)
     heading = rng.uniform(0, 2 * np.pi) if vary else 0.0
     local_R = euler_to_matrix(A)
@@ -469,6 +629,53 @@ def make_motion(action, subject, take, n_frames, seed=0, vary=True, radius=1.0, 
     root = np.c_[xy, m.lift - lo]                                   # the lowest point touches the floor
     P, G = forward_kinematics(local_R, root, subject["offsets"], return_global=True)
     return local_R, root, P, G
+
+
+def make_motion(action, subject, take, n_frames, seed=0, vary=True, radius=1.0, fps=FPS_HZ):
+    """Take `take` of an action family by a subject (motion_take), placed in the studio (place).
+    Return: local_R (F, J, 3, 3), root_trans (F, 3), joints (F, J, 3) world, global_R (F, J, 3, 3)."""
+    m, rng = motion_take(action, subject, take, n_frames, seed, vary, fps)
+    return place(m, subject, rng, radius, vary)
+
+
+def make_chain(subject, take, n_frames, families=None, seed=0, radius=1.0, fps=FPS_HZ):
+    """A long take that chains motions of `families` (default SEEN_FAMILIES), each 1.5-3.5 s, into one of n_frames:
+    over 0.5-0.8 s the next motion's angles, yaw, lift and root velocity are blended in (a smoothstep), so the
+    joints and the root move on without a jump; each motion's path is turned so that it heads back toward the
+    studio's centre. Return place's four arrays and the family of each frame (F,) (the incoming one from the
+    middle of each blend)."""
+    families = SEEN_FAMILIES if families is None else families
+    rng = np.random.default_rng([seed, subject["sid"], 7919, take])
+    A, yaw, vel, lift = np.zeros((n_frames, J, 3)), np.zeros(n_frames), np.zeros((n_frames, 2)), np.zeros(n_frames)
+    label, end, k, a = np.zeros(n_frames, int), 0, 0, None
+    while end < n_frames:                                           # motion k: frames start .. end, the first
+        other = [f for f in families if f != a] or families         # `blend` of them over the last of motion k-1
+        a = other[rng.integers(len(other))]                         # (another motion than the last)
+        blend = min(int(rng.uniform(0.5, 0.8) * fps), end)
+        start = end - blend
+        n = min(int(rng.uniform(1.5, 3.5) * fps) + blend, n_frames - start)
+        m, _ = motion_take(a, subject, 10 ** 6 + 1000 * take + k, n, seed, fps=fps)   # no plain take's stream
+        d, pos = m.xy[-1] - m.xy[0], vel[:start].sum(0)
+        if np.linalg.norm(d) > 1e-6:                                # at most 1 m a motion, headed toward the centre
+            m.xy *= min(1.0, 1.0 / np.linalg.norm(d))
+            goal = rng.normal(0, 0.3, 2) - pos
+            turn = np.arctan2(goal[1], goal[0]) - np.arctan2(d[1], d[0])
+        else:                                                       # on the spot: face about the same way
+            turn = yaw[start] - m.yaw[0] + rng.uniform(-1.5, 1.5)
+        c, s = np.cos(turn), np.sin(turn)
+        v = np.gradient(m.xy @ np.array([[c, s], [-s, c]]), axis=0) if n > 1 else np.zeros((1, 2))
+        y = m.yaw + turn
+        y += 2 * np.pi * np.round((yaw[start] - y[0]) / (2 * np.pi))   # within half a turn of the yaw so far
+        w = _smoothstep((np.arange(n) + 1) / (blend + 1))           # 0 -> 1 over the blend, then 1
+        sl = slice(start, start + n)
+        A[sl] = (1 - w[:, None, None]) * A[sl] + w[:, None, None] * m.A
+        yaw[sl], lift[sl] = (1 - w) * yaw[sl] + w * y, (1 - w) * lift[sl] + w * m.lift
+        vel[sl] = (1 - w[:, None]) * vel[sl] + w[:, None] * v
+        label[start + blend // 2:] = FAMILIES.index(a)
+        end, k = start + n, k + 1
+    m = Take(np.arange(n_frames) / fps, 1.0, rng)
+    m.A, m.yaw, m.lift, m.xy = A, yaw, lift, np.cumsum(vel, 0)
+    return (*place(m, subject, rng, radius), label)
 
 
 _MIRROR = {j: j for j in range(J)}
@@ -896,25 +1103,39 @@ def gpc_check(n_frames=120, noise=0.01, stray=0.01, edge=0.5, seed=0):
 # -----------------------------------------------------------------------------
 # ToyMVPose3D: build, cache, load
 
-VERSION = 6
-SPLITS = ("train", "val", "test", "novel_sensor")
+VERSION = 7
+SPLITS = ("train", "val", "test", "novel_sensor", "long")
+CHAIN = "mixed"                                                     # the family of a chained take (make_chain)
+SEQ_FAMILIES = FAMILIES + (CHAIN,)
 # train: many short takes, each its own subject, family (SEEN_FAMILIES, free motion a third of them) and random
-# sensor; val: the seen families, sensor 0; test: every family, sensor 0 (the paper's single view, long enough
-# to watch autoregressive drift over 2 s); novel_sensor: the test split's first takes seen by novel sensors.
-# default: 960 training takes x 16 frames (12,480 windows at T = 4), 26 val, 152 test and 76 novel-sensor
-# sequences, 30,016 frames. full: MVPose3D's scale (215k frames) at 320 x 240, hours
+# sensor, and chained takes of the seen families; val: the seen families and one chained take per subject,
+# sensor 0; test: every family, sensor 0; novel_sensor: the test split's takes of subject 43 seen by novel
+# sensors; long: chained 10 s takes of the test subjects, sensor 0, the first of each subject from the seen
+# families, the second from every family (the unseen ones too).
+# default: 440 short training takes x 16 frames and 10 chained ones x 300 (8,690 windows at T = 4), 44 val,
+# 108 test, 27 novel-sensor and 8 long sequences, 23,024 frames. full: MVPose3D's scale (215k frames) at 320 x 240
 SIZES = {
     "tiny": dict(train=(1, 2), train_takes=8, frames=12, val=(41,), test=(43,), test_takes=1, test_frames=12,
-                 val_frames=12, families=("walking_in_place", "kick", "sit_to_stand", "free_motion"), scale=0.4),
-    "default": dict(train=TRAIN_SUBJECTS, train_takes=960, frames=16, val=VAL_SUBJECTS, test=TEST_SUBJECTS,
-                    test_takes=2, test_frames=64, val_frames=32, families=FAMILIES, scale=0.5),
-    "full": dict(train=TRAIN_SUBJECTS, train_takes=10800, frames=20, val=VAL_SUBJECTS, test=TEST_SUBJECTS,
-                 test_takes=4, test_frames=300, val_frames=300, families=FAMILIES, scale=1.0),
+                 val_frames=12, families=("walking_in_place", "kick", "sit_to_stand", "free_motion", "spin"),
+                 scale=0.4, train_chains=1, val_chains=0, long_takes=1, chain_frames=110),
+    "default": dict(train=TRAIN_SUBJECTS, train_takes=440, frames=16, val=VAL_SUBJECTS, test=TEST_SUBJECTS,
+                    test_takes=1, test_frames=64, val_frames=32, families=FAMILIES, scale=0.5, train_chains=10,
+                    val_chains=1, long_takes=2, chain_frames=300),
+    "full": dict(train=TRAIN_SUBJECTS, train_takes=9600, frames=20, val=VAL_SUBJECTS, test=TEST_SUBJECTS,
+                 test_takes=4, test_frames=300, val_frames=300, families=FAMILIES, scale=1.0, train_chains=200,
+                 val_chains=2, long_takes=4, chain_frames=600),
 }
 
 
+def chain_families(size, split, take):
+    """The families a chained take of `split` draws its motions from: the seen ones, and for the long split's
+    odd takes every family of the set (the unseen ones too)."""
+    fams = SIZES[size]["families"]
+    return tuple(a for a in fams if split == "long" and take % 2 == 1 or a in SEEN_FAMILIES)
+
+
 def takes(size="default", seed=0):
-    """The takes of a set: a list of (split, subject, family, take, frames)."""
+    """The takes of a set: a list of (split, subject, family, take, frames); family CHAIN is a chained take."""
     cfg = SIZES[size]
     seen = [a for a in cfg["families"] if a in SEEN_FAMILIES and a != "free_motion"]
     rng = np.random.default_rng([seed, 7])
@@ -922,10 +1143,14 @@ def takes(size="default", seed=0):
     for k in range(cfg["train_takes"]):                             # a third free motion, the rest the seen families
         a = "free_motion" if ("free_motion" in cfg["families"] and k % 3 == 2) else seen[rng.integers(len(seen))]
         out.append(("train", cfg["train"][k % len(cfg["train"])], a, k, cfg["frames"]))
+    out += [("train", cfg["train"][(7 * k) % len(cfg["train"])], CHAIN, k, cfg["chain_frames"])
+            for k in range(cfg["train_chains"])]
     out += [("val", s, a, 0, cfg["val_frames"]) for s in cfg["val"] for a in cfg["families"] if a in SEEN_FAMILIES]
+    out += [("val", s, CHAIN, r, cfg["chain_frames"]) for s in cfg["val"] for r in range(cfg["val_chains"])]
     out += [("test", s, a, r, cfg["test_frames"]) for s in cfg["test"] for a in cfg["families"]
             for r in range(cfg["test_takes"])]
-    out += [("novel_sensor", s, a, 0, cfg["test_frames"]) for s in cfg["test"][::3] for a in cfg["families"]]
+    out += [("novel_sensor", s, a, 0, cfg["test_frames"]) for s in cfg["test"][:1] for a in cfg["families"]]
+    out += [("long", s, CHAIN, r, cfg["chain_frames"]) for s in cfg["test"] for r in range(cfg["long_takes"])]
     return out
 
 
@@ -960,20 +1185,24 @@ def render_take(ends, radii, sensors, rng):
 
 
 def _build_job(args):
-    """One take: its motion (the test split's radius is smaller, so sensor 0 sees it all), then its sensors
-    (train: `views` random ones; val/test: the fixed sensors 0..views-1; novel_sensor: `views` novel ones) and
-    per frame a depth map and its segmented cloud. Return the take, local_R, joints, the clouds and the sensors'
-    positions (views, 3)."""
+    """One take: its motion (a chained one for family CHAIN; the held-out splits' radius is smaller, so sensor 0
+    sees it all), then its sensors (train: `views` random ones; val/test/long: the fixed sensors 0..views-1;
+    novel_sensor: `views` novel ones) and per frame a depth map and its segmented cloud. Return the take, local_R,
+    joints, the clouds, the sensors' positions (views, 3) and the family of each frame (F,)."""
     size, seed, views, (split, sid, a, take, F) = args
     torch.set_num_threads(1)                                        # one core per worker
     subject = make_subject(sid)
-    local_R, _, P, G = make_motion(a, subject, take, F, seed, radius=2.0 if split == "train" else 1.0)
+    radius = 2.0 if split == "train" else 1.0
+    if a == CHAIN:
+        local_R, _, P, G, motion = make_chain(subject, take, F, chain_families(size, split, take), seed, radius)
+    else:
+        (local_R, _, P, G), motion = make_motion(a, subject, take, F, seed, radius=radius), np.full(F, FAMILIES.index(a))
     ends = capsule_ends(P, G, subject["scale"])                    # (F, C, 2, 3)
-    rng = np.random.default_rng([seed, sid, FAMILIES.index(a), take, SPLITS.index(split)])
+    rng = np.random.default_rng([seed, sid, SEQ_FAMILIES.index(a), take, SPLITS.index(split)])
     kind = {"train": "train", "novel_sensor": "novel"}.get(split, "fixed")
     sensors = take_sensors(rng, body_points(ends, subject["radii"]), views, kind, SIZES[size]["scale"])
     clouds = render_take(ends, subject["radii"], sensors, rng)
-    return (split, sid, a, take), local_R, P, clouds, np.array([s["T_ext"][:3, 3] for s, _ in sensors])
+    return (split, sid, a, take), local_R, P, clouds, np.array([s["T_ext"][:3, 3] for s, _ in sensors]), motion
 
 
 def savez_atomic(path, **arrays):
@@ -1066,7 +1295,7 @@ def build(size="default", seed=0, views=1, path=None, workers=2):
             seqs.append(out)
             progress.update(len(out[2]))
     progress.close()
-    tk, local_R, P, clouds, sensor_xyz = zip(*seqs)
+    tk, local_R, P, clouds, sensor_xyz, motion = zip(*seqs)
     split, sid, act, take = zip(*tk)
     clouds = [c for seq in clouds for frame in seq for c in frame]  # (frame, view) order
     sizes = np.array([len(c) for c in clouds], np.int64).reshape(-1, views)  # (frames, views)
@@ -1074,7 +1303,8 @@ def build(size="default", seed=0, views=1, path=None, workers=2):
                  cloud_sizes=sizes, joints=np.concatenate(P).astype(np.float32),
                  pose=np.concatenate([pose_vector(p, R) for p, R in zip(P, local_R)]),
                  seq_lengths=np.array([len(p) for p in P]), seq_split=np.array([SPLITS.index(s) for s in split]),
-                 seq_subject=np.array(sid), seq_action=np.array([FAMILIES.index(a) for a in act]),
+                 seq_subject=np.array(sid), seq_action=np.array([SEQ_FAMILIES.index(a) for a in act]),
+                 frame_motion=np.concatenate(motion),
                  seq_take=np.array(take), seq_sensor=np.array(sensor_xyz, np.float32),
                  build_seconds=np.array(time.time() - t0))
     print(f"built {len(seqs)} sequences, {len(sizes)} frames, {sizes.mean():.0f} points per frame and view "
@@ -1139,7 +1369,7 @@ class WindowDataset(torch.utils.data.Dataset):
     frame (the last frame's index in its sequence). Consecutive indices in one sequence are consecutive windows."""
 
     def _setup(self, clouds, pose, seq_lengths, actions, subjects, names, parents, T, N, seed, fps_cache=None,
-               gpc=False):
+               gpc=False, motions=None):
         self.T, self.N, self.parents, self.J = T, N, tuple(int(p) for p in parents), len(parents)
         if min(seq_lengths) < T:
             raise ValueError(f"{type(self).__name__}: a sequence has {min(seq_lengths)} frames, fewer than T = {T}")
@@ -1163,6 +1393,7 @@ class WindowDataset(torch.utils.data.Dataset):
         self._pose = torch.from_numpy(np.asarray(pose, np.float32))  # (F, J, 9)
         self._start = np.r_[0, np.cumsum(seq_lengths)].astype(np.int64)
         self._seq_action, self._seq_subject, self._seq_name = list(actions), list(subjects), list(names)
+        self._motion = None if motions is None else np.asarray(motions)   # (F,) each frame's motion (str)
         self._win_start = np.r_[0, np.cumsum(np.asarray(seq_lengths) - T + 1)]  # first window of each sequence
         if self.n_padded:
             print(f"{type(self).__name__}: {self.n_padded} of {len(clouds)} frames had fewer than N = {N} points "
@@ -1192,10 +1423,12 @@ class WindowDataset(torch.utils.data.Dataset):
 
     def sequence(self, k):
         """Sequence k whole (for autoregressive evaluation): points (F, N, 3), center (F, 3), pose (F, J, 9),
-        root (F, 3) the world position of joint 0 (so predictions can be drawn back in the scene)."""
+        root (F, 3) the world position of joint 0 (so predictions can be drawn back in the scene), motion (F,)
+        the motion of each frame (the sequence's action where the data has no per-frame one)."""
         sl = slice(int(self._start[k]), int(self._start[k + 1]))
+        motion = np.full(sl.stop - sl.start, self._seq_action[k]) if self._motion is None else self._motion[sl]
         return dict(points=self._points[sl], center=self._center[sl], pose=self._pose[sl],
-                    root=torch.from_numpy(self._joints[sl, 0].astype(np.float32)),
+                    root=torch.from_numpy(self._joints[sl, 0].astype(np.float32)), motion=motion,
                     action=self._seq_action[k], subject=self._seq_subject[k], name=self._seq_name[k])
 
     def raw_cloud(self, k, f):
@@ -1211,13 +1444,14 @@ def cache_path(root, size, seed, views):
 class ToyMVPose3D(WindowDataset):
     """A miniature MVPose3D (sec:dataset), built on first use into `root` and cached. split: "train" (subjects
     1-40, the seen families, random sensors), "val" (41-42, the seen families, sensor 0), "test" (43-46, every
-    family, sensor 0) or "novel_sensor" (the test subjects' first takes from sensor poses no training take used);
+    family, sensor 0), "novel_sensor" (the test subjects' first takes from sensor poses no training take used) or
+    "long" (chained 10 s takes of the test subjects, sensor 0; family CHAIN, each frame's motion in sequence());
     the subjects of train, val and test are disjoint. size: "tiny" (seconds, for tests), "default", "full";
     views: sensors per take, fused (1 as in the paper's experiments; each count is its own cache file).
     FPS down to N runs at load time, so N can change without rebuilding; gpc=True filters every cloud with GPC
     (sec:supp_gpc) before FPS, cached beside the plain FPS results."""
 
-    actions = list(FAMILIES)
+    actions = list(SEQ_FAMILIES)
 
     def __init__(self, split, T=4, N=256, views=1, size="default", seed=0, root="data_cache", workers=2, gpc=False):
         if split not in SPLITS:
@@ -1238,10 +1472,11 @@ class ToyMVPose3D(WindowDataset):
         per = np.split(z["points"].astype(np.float32) / 1000, ends[:-1])   # (frame, view) clouds
         self._joints = z["joints"][frames]
         subj, act = z["seq_subject"], z["seq_action"]
-        names = [f"S{subj[s]:02d}_{FAMILIES[act[s]]}_{z['seq_take'][s]}" for s in keep]
+        names = [f"S{subj[s]:02d}_{SEQ_FAMILIES[act[s]]}_{z['seq_take'][s]}" for s in keep]
         self._setup([np.concatenate(per[views * f:views * f + views]) for f in frames], z["pose"][frames],
-                    z["seq_lengths"][keep], [FAMILIES[act[s]] for s in keep], [int(subj[s]) for s in keep],
-                    names, PARENTS, T, N, seed, fps_cache=path[:-4] + f"_{split}_N{N}{'_gpc' * gpc}_fps.npz", gpc=gpc)
+                    z["seq_lengths"][keep], [SEQ_FAMILIES[act[s]] for s in keep], [int(subj[s]) for s in keep],
+                    names, PARENTS, T, N, seed, fps_cache=path[:-4] + f"_{split}_N{N}{'_gpc' * gpc}_fps.npz", gpc=gpc,
+                    motions=np.array(FAMILIES)[z["frame_motion"][frames]])
         self.sensors = z["seq_sensor"][keep]                        # (S, views, 3) sensor positions per sequence
 
 
@@ -1296,7 +1531,8 @@ class NpzSequences(WindowDataset):
         self._setup(np.split(points.astype(np.float32), np.cumsum(sizes)[:-1]), pose_vector(joints, R), lengths,
                     [str(act[s]) if act is not None else "" for s in starts],
                     [int(subj[s]) if subj is not None else -1 for s in starts],
-                    [f"seq{int(seq[s])}" for s in starts], parents, T, N, seed, gpc=gpc)
+                    [f"seq{int(seq[s])}" for s in starts], parents, T, N, seed, gpc=gpc,
+                    motions=None if act is None else act.astype(str))
 
 
 def _npz_field(path, z, sizes_of, key, shape, kinds, optional=False):
@@ -1373,7 +1609,7 @@ def check_extent(path, points, sizes):
 
 @functools.lru_cache(maxsize=8)  # read-only; sample.py --tables and the tests load each set once per process
 def make_dataset(spec, split, T, N, size="default", views=1, root="data_cache", gpc=False):
-    """--dataset toy -> ToyMVPose3D(split): "train", "val" (chooses best.pt), "test" or "novel_sensor".
+    """--dataset toy -> ToyMVPose3D(split): "train", "val" (chooses best.pt), "test", "novel_sensor" or "long".
     npz:TRAIN.npz,VAL.npz -> NpzSequences: training reads the first file and validates on the second;
     evaluation (split "test") reads the last file named, so sample.py takes npz:TEST.npz. gpc: sec:supp_gpc
     on every cloud before FPS."""
@@ -1383,8 +1619,8 @@ def make_dataset(spec, split, T, N, size="default", views=1, root="data_cache", 
         paths = spec[4:].split(",")
         if split in ("train", "val") and len(paths) != 2:
             raise SystemExit(f"error: training on npz data needs --dataset npz:TRAIN.npz,VAL.npz, got {spec!r}")
-        if split == "novel_sensor":
-            raise SystemExit("error: the novel_sensor split exists only for the toy data")
+        if split in ("novel_sensor", "long"):
+            raise SystemExit(f"error: the {split} split exists only for the toy data")
         return NpzSequences({"train": paths[0], "val": paths[-1]}.get(split, paths[-1]), T=T, N=N, gpc=gpc)
     raise SystemExit(f"error: --dataset must be toy or npz:TRAIN.npz,VAL.npz, got {spec!r}")
 

@@ -53,7 +53,7 @@ from point2pose import (CheckpointError, Point2PoseConfig, Point2PoseTracker, bu
 NAMES = {"dm": "Point2Pose_DM", "cfm": "Point2Pose_OT-CFM", "movin": "MOVIN"}   # the paper's names
 # Mirrors train.PRESETS["cpu"], train.py's default (sample.py does not import train.py): the model of --bench
 # without --ckpt, and the config the reference row of a --table is nearest to.
-CPU_PRESET = dict(lr=3e-4, epochs=9, rotation_residual=False, history_noise_p=0.1, history_jitter=0.01,
+CPU_PRESET = dict(lr=3e-4, epochs=7, rotation_residual=False, history_noise_p=0.1, history_jitter=0.01,
                   history_turn_p=0.2, train_i_closed=False, heading_frame=True, heading_jitter=0.3)
 # The ablations' row names (field, value): (e) also drops the heading frame, which reads its angle from the
 # history (to_heading_frame); "Ours w/o heading frame" (not in the paper) isolates that part.
@@ -159,7 +159,7 @@ def load_sequences(ds, noise=0.0, seed=0, max_seqs=None):
         if noise > 0:
             points = points + noise * torch.randn(points.shape, generator=g)
         seqs.append({"k": k, "points": points, "pose": torch.as_tensor(s["pose"]).float(),
-                     "action": s["action"], "name": s.get("name", str(k)),
+                     "action": s["action"], "name": s.get("name", str(k)), "motion": s.get("motion"),
                      **{key: torch.as_tensor(s[key]).float() for key in ("center", "root") if key in s}})
     return seqs
 
@@ -263,50 +263,81 @@ def frame_errors(pred, gt):
     return 1000 * (pred[..., :3] - gt[..., :3]).norm(dim=-1).mean(-1)
 
 
-def drift(res):
-    """Rollouts: the mean MPJPE over the first 30 and the last 30 predicted frames of each sequence."""
+def pa_mpjpe(pred, gt):
+    """MPJPE after Procrustes alignment (PA-MPJPE; not in the paper), in mm: each predicted frame (E, J, 3) is first
+    moved onto its ground truth by the rotation, scale and translation that fit it best (the closed form of Umeyama
+    1991), so that what is left is the error of the pose, not of its placement, heading or size."""
+    p, g = pred.double(), gt.double()
+    p, g = p - p.mean(-2, keepdim=True), g - g.mean(-2, keepdim=True)
+    U, S, Vh = torch.linalg.svd(p.transpose(-1, -2) @ g)         # (E, 3, 3): p^T g = U S V^T
+    d = torch.ones_like(S)
+    d[:, -1] = torch.sign(torch.linalg.det(Vh.transpose(-1, -2) @ U.transpose(-1, -2)))   # no reflection
+    R = Vh.transpose(-1, -2) @ (d[:, :, None] * U.transpose(-1, -2))   # g ~ s R p
+    s = (S * d).sum(-1) / p.pow(2).sum((-2, -1)).clamp(min=1e-12)
+    aligned = s[:, None, None] * p @ R.transpose(-1, -2)
+    return float(1000 * (aligned - g).norm(dim=-1).mean())
+
+
+def errors(pred, gt):
+    """The paper's two numbers for poses (E, J, 9) (point2pose.pose_errors) and PA-MPJPE beside them."""
+    return {**pose_errors(pred, gt), "pa_mpjpe": pa_mpjpe(pred[..., :3], gt[..., :3])}
+
+
+def drift(res, span=30):
+    """Rollouts: the mean MPJPE over the first and the last `span` predicted frames of each sequence."""
     seq, first, last = res["seq"], [], []
     e = frame_errors(res["pred"], res["gt"])
     for i in seq.unique().tolist():
         m = seq == i  # frames of a sequence are stored in time order
-        first.append(float(e[m][:30].mean()))
-        last.append(float(e[m][-30:].mean()))
+        first.append(float(e[m][:span].mean()))
+        last.append(float(e[m][-span:].mean()))
     ratios = [b / max(a, 1e-9) for a, b in zip(first, last)]
-    return {"first30_mpjpe": sum(first) / len(first), "last30_mpjpe": sum(last) / len(last),
+    return {"span_frames": span, "first_mpjpe": sum(first) / len(first), "last_mpjpe": sum(last) / len(last),
             "ratio": sum(last) / max(sum(first), 1e-9), "worst_sequence_ratio": max(ratios),
             "shortest_sequence_frames": min(int((seq == i).sum()) for i in seq.unique().tolist())}
 
 
-def summarize(res, seqs, history):
-    """Overall and per-action numbers for the model and both baselines; for ar, the drift of each sequence."""
+def summarize(res, seqs, history, span=30):
+    """Overall and per-action (family) numbers for the model and both baselines, per motion where a sequence chains
+    several (data.make_chain: each frame's own motion); for ar, the drift of each sequence over `span` frames."""
     gt, seq = res["gt"], res["seq"]
     out = {"frames": len(gt), "sequences": len(seq.unique()),
-           "overall": {m: pose_errors(res[m], gt) for m in ("pred", "repeat_last", "const_vel")}, "per_action": {}}
+           "overall": {m: errors(res[m], gt) for m in ("pred", "repeat_last", "const_vel")}}
     actions = [seqs[i]["action"] for i in seq.tolist()]
-    for a in sorted(set(actions)):
-        mask = torch.tensor([x == a for x in actions])
-        out["per_action"][a] = {m: pose_errors(res[m][mask], gt[mask]) for m in ("pred", "repeat_last", "const_vel")}
+    motions = [str(seqs[i]["motion"][t]) if "motion" in seqs[i] else a
+               for i, t, a in zip(seq.tolist(), res["t"].tolist(), actions)]
+    for key, labels in (("per_action", actions), ("per_motion", motions)):
+        if key == "per_motion" and motions == actions:
+            continue
+        out[key] = {}
+        for a in sorted(set(labels)):
+            mask = torch.tensor([x == a for x in labels])
+            out[key][a] = {m: errors(res[m][mask], gt[mask]) for m in ("pred", "repeat_last", "const_vel")}
     if history == "ar":
-        out["drift"] = drift(res)
+        out["drift"] = drift(res, span)
     return out
 
 
 def print_summary(s, name, desc):
     print(f"{name} on {desc}: {s['sequences']} sequences, {s['frames']} frames")
     rows = (("pred", name), ("repeat_last", "repeat last frame"), ("const_vel", "constant velocity"))
-    print(f"  {'method':<28}{'MPJPE (mm)':>12}{'Ang. Err (deg)':>16}")
+    print(f"  {'method':<28}{'MPJPE (mm)':>12}{'PA-MPJPE (mm)':>15}{'Ang. Err (deg)':>16}")
     for key, label in rows:
-        print(f"  {label:<28}{s['overall'][key]['mpjpe']:>12.2f}{s['overall'][key]['angular']:>16.2f}")
-    print(f"  per action (MPJPE mm / Ang. Err deg):  {'model':>15}{'repeat last':>17}{'const. vel.':>17}")
-    for a, v in s["per_action"].items():
-        cells = "".join(f"{v[k]['mpjpe']:>10.1f} /{v[k]['angular']:>5.1f}" for k, _ in rows)
-        print(f"    {a:<36}{cells}")
+        v = s["overall"][key]
+        print(f"  {label:<28}{v['mpjpe']:>12.2f}{v['pa_mpjpe']:>15.2f}{v['angular']:>16.2f}")
+    for key, what in (("per_action", "family"), ("per_motion", "motion")):
+        if key not in s:
+            continue
+        print(f"  per {what} (MPJPE / PA-MPJPE mm / Ang. Err deg):  {'model':>14}{'repeat last':>22}{'const. vel.':>22}")
+        for a, v in s[key].items():
+            cells = "".join(f"{v[k]['mpjpe']:>8.1f} /{v[k]['pa_mpjpe']:>5.1f} /{v[k]['angular']:>5.1f}" for k, _ in rows)
+            print(f"    {a:<33}{cells}")
     if "drift" in s:
-        d = s["drift"]
-        print(f"  drift: mean MPJPE over the first 30 predicted frames {d['first30_mpjpe']:.1f} mm, over the last 30 "
-              f"{d['last30_mpjpe']:.1f} mm, ratio {d['ratio']:.2f} (worst sequence {d['worst_sequence_ratio']:.2f})"
+        d, n = s["drift"], s["drift"]["span_frames"]
+        print(f"  drift: mean MPJPE over the first {n} predicted frames {d['first_mpjpe']:.1f} mm, over the last {n} "
+              f"{d['last_mpjpe']:.1f} mm, ratio {d['ratio']:.2f} (worst sequence {d['worst_sequence_ratio']:.2f})"
               + (f"; the two spans overlap: the shortest sequence has {d['shortest_sequence_frames']} predicted frames"
-                 if d["shortest_sequence_frames"] < 60 else ""))
+                 if d["shortest_sequence_frames"] < 2 * n else ""))
 
 
 Protocol = collections.namedtuple("Protocol", "history init T1 N noise split", defaults=("gt", None, None, 0.0, "test"))
@@ -337,7 +368,7 @@ class Evaluator:
                                device=self.device, label=label)
             except ValueError as e:  # the model's one line for inputs it cannot take (a non-finite prediction)
                 fail(f"{self.path}: {e}")
-            out = (summarize(res, seqs, history), res, seqs)
+            out = (summarize(res, seqs, history, LONG_SPAN if split == "long" else 30), res, seqs)
             self.cache[p] = out if self.keep else (out[0], None, None)
             return out
         return self.cache[p]
@@ -357,7 +388,7 @@ def subset_metrics(res, seqs, keep):
     if not mask.any():
         return None
     return {"frames": int(mask.sum()), "sequences": len(res["seq"][mask].unique()),
-            **{m: pose_errors(res[m][mask], res["gt"][mask]) for m in ("pred", "repeat_last", "const_vel")}}
+            **{m: errors(res[m][mask], res["gt"][mask]) for m in ("pred", "repeat_last", "const_vel")}}
 
 
 def generalisation(ev, history="gt", T1=None):
@@ -379,6 +410,50 @@ def generalisation(ev, history="gt", T1=None):
         if out[a] and out[b]:
             out[f"gap_{a}"] = out[a]["pred"]["mpjpe"] / out[b]["pred"]["mpjpe"]
     return out
+
+
+LONG_SPAN = 3 * data.FPS_HZ  # the long split's drift compares its last 3 s with its first 3 s
+
+
+def tracking(ev, T1=None):
+    """The live-capture case (not in the paper): rollouts from noise (own predictions as history, the first T-1
+    poses N(0, I)) on the test split, seen against unseen families, and on the long split's 10 s chained takes:
+    their error against the test split's, the drift (last 3 s against first 3 s), the error in each second and per
+    motion. Returns a dict, or None for data without the long split."""
+    if (ev.args.dataset or ev.run.get("dataset", "toy")) != "toy":
+        return None
+    s_test, res, seqs = ev("ar", "noise", T1)
+    s_long, res_l, _ = ev("ar", "noise", T1, split="long")
+    seen = subset_metrics(res, seqs, lambda s: s["action"] not in data.UNSEEN_ACTIONS)
+    unseen = subset_metrics(res, seqs, lambda s: s["action"] in data.UNSEEN_ACTIONS)
+    e, sec = frame_errors(res_l["pred"], res_l["gt"]), res_l["t"] // data.FPS_HZ
+    test, long = s_test["overall"]["pred"], s_long["overall"]["pred"]
+    return {"test": test, "seen": seen, "unseen": unseen,
+            "gap_unseen": unseen["pred"]["mpjpe"] / seen["pred"]["mpjpe"] if seen and unseen else None,
+            "long": s_long, "long_vs_test": long["mpjpe"] / test["mpjpe"],
+            "per_second_mpjpe": [float(e[sec == k].mean()) for k in sec.unique().tolist()]}
+
+
+def print_tracking(tr, name):
+    print(f"\ntracking ({name}, rollouts from noise: own predictions as history, the first T-1 poses N(0, I))")
+    print(f"  {'frames':<46}{'MPJPE (mm)':>12}{'PA-MPJPE':>10}{'Ang. Err':>10}{'ratio':>8}")
+    d = tr["long"]["drift"]
+    rows = (("test split", tr["test"], None), ("  seen families", tr["seen"] and tr["seen"]["pred"], None),
+            ("  unseen families (gap: unseen / seen)", tr["unseen"] and tr["unseen"]["pred"], tr["gap_unseen"]),
+            (f"long split, {tr['long']['sequences']} chained takes (/ test)", tr["long"]["overall"]["pred"],
+             tr["long_vs_test"]),
+            ("  its first 3 s", {"mpjpe": d["first_mpjpe"]}, None),
+            ("  its last 3 s (/ first 3 s)", {"mpjpe": d["last_mpjpe"]}, d["ratio"]))
+    for label, v, ratio in rows:
+        if v is not None:
+            print(f"  {label:<46}{v['mpjpe']:>12.2f}" + "".join(f"{v[k]:>10.2f}" if k in v else " " * 10
+                                                             for k in ("pa_mpjpe", "angular"))
+                  + (f"{ratio:>8.2f}" if ratio else ""))
+    print("  long split, MPJPE in each second (mm): " + " ".join(f"{v:.0f}" for v in tr["per_second_mpjpe"]))
+    print(f"  long split per motion (MPJPE / PA-MPJPE mm / Ang. Err deg):  {'model':>8}{'repeat last':>22}")
+    for a, v in tr["long"]["per_motion"].items():
+        print(f"    {a:<33}" + "".join(f"{v[k]['mpjpe']:>8.1f} /{v[k]['pa_mpjpe']:>5.1f} /{v[k]['angular']:>5.1f}"
+                                        for k in ("pred", "repeat_last")))
 
 
 def print_generalisation(g, name, history):
@@ -585,7 +660,7 @@ def seed_row(label, evs, p, key="pred"):
     """One table row: the numbers of every run (seed) of a config under Protocol p, and their mean and range."""
     runs = [{"run": ev.path, "seed": ev.run.get("seed", 0), **ev.overall(p, key)} for ev in evs]
     return {"label": label, "protocol": p._asdict(), "runs": runs,
-            **{m: seed_stats([r[m] for r in runs]) for m in ("mpjpe", "angular")}}
+            **{m: seed_stats([r[m] for r in runs]) for m in ("mpjpe", "pa_mpjpe", "angular")}}
 
 
 def make_table(kind, groups, ref, args):
@@ -631,9 +706,10 @@ def print_seed_table(title, rows):
         return f"{s['mean']:.2f}" + (f" ({s['lo']:.2f}-{s['hi']:.2f})" if s["lo"] != s["hi"] else "")
 
     print(f"\n{title}" + (f"; mean (range) over seeds {' '.join(map(str, seeds))}" if several else ""))
-    print(f"  {'Method':<{width}}{'MPJPE (mm)':>24}{'Ang. Err (deg)':>24}{'seeds':>7}  vs Ours")
+    print(f"  {'Method':<{width}}{'MPJPE (mm)':>24}{'PA-MPJPE (mm)':>24}{'Ang. Err (deg)':>24}{'seeds':>7}  vs Ours")
     for r in rows:
-        print(f"  {r['label']:<{width}}{cell(r['mpjpe']):>24}{cell(r['angular']):>24}{r['mpjpe']['n']:>7}  {r['vs_ours']}")
+        print(f"  {r['label']:<{width}}{cell(r['mpjpe']):>24}{cell(r['pa_mpjpe']):>24}{cell(r['angular']):>24}"
+              f"{r['mpjpe']['n']:>7}  {r['vs_ours']}")
 
 
 def misfit(kind, groups, ref, k):
@@ -819,14 +895,14 @@ def plot_drift(ev, baseline, args):
     """--plot-drift: the rollout error of the model, of --baseline-ckpt (at its own T) and of the two trivial
     baselines against frame index; the curves for --json."""
     T1 = args.infer_frames or ev.cfg.T
-    _, res, _ = ev("ar", args.init, T1, args.points, args.noise)
+    _, res, _ = ev("ar", args.init, T1, args.points, args.noise, args.split)
     curves = {f"{NAMES[ev.method]} (T={ev.cfg.T} -> T={T1})": drift_curve(res, "pred")}
     if baseline is not None:
         curves[f"{NAMES[baseline.method]} (T={baseline.cfg.T})"] = drift_curve(
-            baseline("ar", args.init, None, None, args.noise)[1], "pred")
+            baseline("ar", args.init, None, None, args.noise, args.split)[1], "pred")
     curves.update({"repeat last frame": drift_curve(res, "repeat_last"), "constant velocity": drift_curve(res, "const_vel")})
     try:
-        data.save_drift_png(args.plot_drift, curves, f"rollouts on the test split (own predictions as history, init "
+        data.save_drift_png(args.plot_drift, curves, f"rollouts on the {args.split} split (own predictions as history, init "
                             f"{args.init}):\nmean and interquartile range over the sequences")
     except data.WriteError as e:
         fail(str(e))
@@ -853,8 +929,12 @@ def _protocol_flags(p):
                    help="sampler: must be the checkpoint's generative process (default: the checkpoint's)")
     p.add_argument("--seed", type=data.NONNEGATIVE, default=0, help="seeds the sampling noise, --init noise and --noise (default: 0)")
     p.add_argument("--max-seqs", type=data.POSITIVE, default=None, help="evaluate this many test sequences, evenly spread (default: all)")
+    p.add_argument("--split", default="test", choices=data.SPLITS[1:],
+                   help="the split the protocol runs on (default: test; val to choose settings; the toy's "
+                        "novel_sensor and long)")
     p.add_argument("--no-generalisation", action="store_true",
-                   help="skip the seen/unseen-family and fixed/novel-sensor protocols printed after the main table")
+                   help="skip the protocols printed after the main table: seen/unseen families, fixed/novel "
+                        "sensors, and tracking (rollouts from noise on test and long)")
 
 
 def _data_flags(p):
@@ -987,20 +1067,26 @@ def bench_command(args, device):
 
 def main_summary(ev, args, report):
     """The protocol of the flags: the summary table, and the generalisation protocols where they apply."""
-    summary, res, seqs = ev(args.history, args.init, args.infer_frames, args.points, args.noise)
+    summary, res, seqs = ev(args.history, args.init, args.infer_frames, args.points, args.noise, args.split)
     cfg, T1 = ev.cfg, args.infer_frames or ev.cfg.T
-    desc = (f"{ev.run.get('dataset', 'toy')} test split; history {args.history}"
+    desc = (f"{ev.run.get('dataset', 'toy')} {args.split} split; history {args.history}"
             + (f" (init {args.init})" if args.history == "ar" else "")
             + f", T={cfg.T}->{T1}, N={args.points or cfg.N}, noise {args.noise:g} m, {args.steps or cfg.I} steps, "
               f"sampler {ev.method}")
     print_summary(summary, NAMES[ev.method], desc)
-    report["eval"] = {"history": args.history, "init": args.init, "T": cfg.T, "T1": T1, "N": args.points or cfg.N,
-                      "noise": args.noise, "steps": args.steps or cfg.I, "method": ev.method, **summary}
-    if not args.no_generalisation and args.init == "gt" and not args.points and not args.noise:
-        g = generalisation(ev, args.history, args.infer_frames)
-        if g is not None:
-            print_generalisation(g, NAMES[ev.method], args.history)
-            report["generalisation"] = g
+    report["eval"] = {"split": args.split, "history": args.history, "init": args.init, "T": cfg.T, "T1": T1,
+                      "N": args.points or cfg.N, "noise": args.noise, "steps": args.steps or cfg.I, "method": ev.method,
+                      **summary}
+    if args.no_generalisation or args.points or args.noise or args.split != "test":
+        return res, seqs
+    g = generalisation(ev, args.history, args.infer_frames) if args.init == "gt" else None
+    if g is not None:
+        print_generalisation(g, NAMES[ev.method], args.history)
+        report["generalisation"] = g
+    tr = tracking(ev, args.infer_frames)
+    if tr is not None:
+        print_tracking(tr, NAMES[ev.method])
+        report["tracking"] = tr
     return res, seqs
 
 

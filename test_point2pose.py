@@ -876,7 +876,7 @@ def _motion_check(a, sub, take, F=60, radius=1.0):
     lo, _ = data._standing(sub["offsets"], sub["radii"], sub["scale"], R)
     contact = lo + root[:, 2]                                      # the lowest body point's height
     assert contact.min() > -1e-9 and contact.min() < 0.05          # never below the floor, and on it
-    if a not in ("jump_rotate_180", "jumping_gymnastics", "running_straight", "running_circle", "boxing_while_running"):
+    if a not in data.FLIGHT:
         np.testing.assert_allclose(contact, 0, atol=1e-9)          # no flight phase: on the floor in every frame
     assert np.linalg.norm(root[:, :2], axis=-1).max() <= radius + 1e-9   # inside the studio's capture area
     for j in (4, 5):                                                # knees: flexion only, at most 2.5 rad
@@ -936,6 +936,104 @@ def test_free_motion_holds_postures_at_the_ends_of_the_torso_and_arm_ranges():
     assert np.mean(asym) > 0.2 and np.mean(side) > 0.3, (np.mean(asym), np.mean(side))
 
 
+def _yaw(R):
+    """The root's heading (F,) unwrapped, from local_R (F, J, 3, 3): where its -y (the facing direction) points."""
+    f = R[:, 0] @ np.array([0, -1.0, 0])
+    return np.unwrap(np.arctan2(f[:, 0], -f[:, 1]))
+
+
+def _lowest(sub, P, G):
+    """(F,) the joint nearest the floor's capsule-bottom, and (F,) that height, per frame."""
+    ends = data.capsule_ends(P, G, sub["scale"])                   # (F, C, 2, 3)
+    z = ends[..., 2] - sub["radii"][:, None]                        # (F, C, 2)
+    c = z.reshape(len(z), -1).argmin(1)
+    joint = np.array([data.CAPSULES[i // 2][2 * (i % 2)] for i in c])
+    return joint, z.reshape(len(z), -1).min(1)
+
+
+@pytest.mark.parametrize("family", data.EXTRA_FAMILIES)
+def test_the_motions_real_people_make_are_written_inside_the_joint_limits(family):
+    """Clipping to the joint limits is a guard, not the motion: before it, no angle goes past a limit by more
+    than 0.1 rad (a clipped spin or kneel would freeze in a pose no one makes)."""
+    for sid in (3, 21, 44):
+        for take in range(4):
+            m, _ = data.motion_take(family, data.make_subject(sid), take, 90)
+            past = np.maximum(m.A - data._LIMITS[..., 1], data._LIMITS[..., 0] - m.A).max()
+            assert past < 0.1, (family, sid, take, past)
+
+
+def test_a_spin_turns_up_to_1_5_turns_a_second_on_its_feet():
+    rates = []
+    for sid in (1, 9, 43, 46):
+        sub = data.make_subject(sid)
+        for take in range(5):
+            R, root, P, G = data.make_motion("spin", sub, take, 120)
+            rates.append(np.abs(np.diff(_yaw(R))).max() * data.FPS_HZ / (2 * np.pi))
+            joint, z = _lowest(sub, P, G)
+            assert np.isin(joint, [7, 8, 10, 11]).all(), set(joint) # a foot or ankle is the lowest point
+            np.testing.assert_allclose(z, 0, atol=1e-9)             # and it stands on the floor
+    assert 1.0 < max(rates) <= 1.55 and min(rates) > 0.5, (min(rates), max(rates))   # turns a second
+
+
+def test_a_kneel_puts_a_knee_on_the_floor_and_reach_floor_bends_the_torso_far():
+    for sid in (2, 30, 43, 46):
+        sub = data.make_subject(sid)
+        for take in range(4):
+            R, root, P, G = data.make_motion("kneel", sub, take, 150)
+            joint, z = _lowest(sub, P, G)
+            knee = P[:, [4, 5], 2].min(1) - sub["radii"][15]        # the shin capsule's radius at the knee
+            assert knee.min() < 0.04, (sid, take, knee.min())       # a knee down on the floor
+            assert root[:, 2].min() < 0.4 * sub["height"]           # the pelvis low, as in kneeling
+            R, root, P, G = data.make_motion("reach_floor", sub, take, 150)
+            up = P[:, 12] - P[:, 0]                                 # pelvis to neck
+            lean = np.degrees(np.arccos(up[:, 2] / np.linalg.norm(up, axis=1)))
+            assert lean.max() > 60, (sid, take, lean.max())         # the torso far from upright
+            assert (P[:, [22, 23], 2].min(1) < P[:, [4, 5], 2].max(1)).any()   # a hand below the knees
+
+
+def test_jogging_reverses_and_squat_lunge_goes_deep():
+    for sid in (4, 44):
+        sub = data.make_subject(sid)
+        turned = []
+        for take in range(4):
+            R, root, P, G = data.make_motion("jogging", sub, take, 150, radius=8.0)
+            v = np.diff(root[:, :2], axis=0)
+            turned.append(np.abs(np.diff(_yaw(R)[[0, -1]])) > 2.5)   # the heading comes about over 5 s
+            assert np.linalg.norm(v, axis=1).mean() * data.FPS_HZ > 0.5      # it runs, not in place
+            R, root, P, G = data.make_motion("squat_lunge", sub, take, 150)
+            assert root[:, 2].min() < 0.4 * sub["height"], (sid, take)   # standing, the pelvis is at 0.53
+        assert any(turned)
+
+
+def test_chained_takes_blend_their_motions_without_a_jump():
+    """make_chain: at least three motions in 10 s, each frame's joints, root and angles moving as little from the
+    last as inside one motion (no cut), on the floor, inside the limits, and each frame labelled."""
+    for sid, take in ((5, 0), (43, 1), (46, 2)):
+        sub = data.make_subject(sid)
+        fams = data.chain_families("default", "long", take)
+        R, root, P, G, label = data.make_chain(sub, take, 300, fams)
+        names = [data.FAMILIES[i] for i in dict.fromkeys(label)]
+        assert len(names) >= 3 and set(names) <= set(fams), names
+        step = np.linalg.norm(np.diff(P, axis=0), axis=-1).max(1) * data.FPS_HZ   # (F-1,) fastest joint, m/s
+        assert step.max() < 12.0, step.max()
+        assert np.linalg.norm(np.diff(root[:, :2], axis=0), axis=-1).max() * data.FPS_HZ < 4.0   # root m/s
+        rot = np.arccos(np.clip((np.einsum("fjab,fjab->fj", R[1:], R[:-1]) - 1) / 2, -1, 1))    # per joint, rad
+        assert rot.max() < 0.6, rot.max()                           # no joint snaps to another angle
+        lo, _ = data._standing(sub["offsets"], sub["radii"], sub["scale"], R)
+        assert (lo + root[:, 2]).min() > -1e-9                      # never below the floor
+        assert np.abs(np.diff(root[:, 2])).max() * data.FPS_HZ < 3.0   # the lift blends as well
+
+
+def test_a_hard_cut_between_two_motions_is_what_the_chain_test_catches():
+    """The chain test's bounds fail on two motions put one after the other without a blend."""
+    sub = data.make_subject(5)
+    R1, _, P1, _ = data.make_motion("kneel", sub, 0, 60)
+    R2, _, P2, _ = data.make_motion("spin", sub, 0, 60)
+    R = np.concatenate([R1, R2])
+    rot = np.arccos(np.clip((np.einsum("fjab,fjab->fj", R[1:], R[:-1]) - 1) / 2, -1, 1))
+    assert rot.max() > 0.6
+
+
 def test_random_sensors_keep_the_body_in_view_and_novel_ones_are_apart():
     sub = data.make_subject(8)
     lo, hi = data.NOVEL_AZIMUTH
@@ -974,7 +1072,7 @@ def _pose_distance(A, B):
 def test_the_18_actions_are_distinct():
     """In their plain form (vary=False), two families are at least 3 cm apart per joint, several times the
     sensor noise; the chamfer distance makes the measure independent of timing."""
-    assert len(data.ACTIONS) == len(set(data.ACTIONS)) == 18 and data.FAMILIES[-1] == "free_motion"
+    assert len(data.ACTIONS) == len(set(data.ACTIONS)) == 18 and data.FAMILIES[18] == "free_motion"
     sub = data.make_subject(1)
     X = [_canonical(a, 0, sub, F=75, vary=False) for a in data.ACTIONS]
     between = min(_pose_distance(X[i], X[j]) for i in range(18) for j in range(i + 1, 18))
@@ -1166,6 +1264,26 @@ def test_splits_have_disjoint_subjects_and_training_never_sees_the_unseen_famili
         t = names.index(novel.sequence(k)["name"])
         torch.testing.assert_close(novel.sequence(k)["pose"], test.sequence(t)["pose"])
         assert not np.allclose(novel.sensors[k], test.sensors[t])
+
+
+def test_the_long_split_is_chained_takes_of_the_test_subjects_some_with_the_unseen_families(tiny_root, tiny_train):
+    seen = {m for k in range(tiny_train.num_sequences) for m in tiny_train.sequence(k)["motion"]}
+    assert data.CHAIN in {tiny_train.sequence(k)["action"] for k in range(tiny_train.num_sequences)}
+    assert not seen & set(data.UNSEEN_ACTIONS)                      # no training frame, chained ones included
+    long = data.ToyMVPose3D("long", T=4, N=64, size="tiny", root=tiny_root)
+    subjects = {long.sequence(k)["subject"] for k in range(long.num_sequences)}
+    assert subjects <= set(data.TEST_SUBJECTS) and not subjects & set(data.TRAIN_SUBJECTS + data.VAL_SUBJECTS)
+    s = long.sequence(0)
+    assert s["action"] == data.CHAIN and len(s["motion"]) == len(s["pose"]) and len(set(s["motion"])) >= 2
+    default = [tk for tk in data.takes("default") if tk[0] == "long"]
+    assert len(default) == 8 and {tk[4] for tk in default} == {10 * data.FPS_HZ}   # 10 s takes
+    assert {tk[1] for tk in default} == set(data.TEST_SUBJECTS)
+    with_unseen = [tk for tk in default if set(data.chain_families("default", "long", tk[3])) & set(data.UNSEEN_ACTIONS)]
+    assert 0 < len(with_unseen) < len(default)                      # some of them, not all
+    for split in ("train", "val"):                                 # training and validation chains: seen families only
+        assert not set(data.chain_families("default", split, 1)) & set(data.UNSEEN_ACTIONS)
+    train = [tk for tk in data.takes("default") if tk[0] == "train" and tk[2] == data.CHAIN]
+    assert len(train) >= 10 and all(tk[4] >= 10 * data.FPS_HZ for tk in train)   # training uses long takes too
 
 
 def test_dataset_is_deterministic_for_a_seed_and_n_changes_without_rebuilding(tiny_root, tiny_train, tmp_path):
@@ -1499,11 +1617,50 @@ def test_generalisation_protocols_split_the_test_frames_by_family_and_compare_th
                        "--history", history])
     g, ev = rep["generalisation"], rep["eval"]
     assert g["seen"]["frames"] + g["unseen"]["frames"] == ev["frames"]   # every test frame, in one of the two
-    assert g["unseen"]["frames"] == ev["frames"] // 4                  # tiny: sit_to_stand of 4 families
+    assert g["unseen"]["frames"] == ev["frames"] // 5                  # tiny: sit_to_stand of 5 families
     assert g["fixed_sensor"]["frames"] == g["novel_sensor"]["frames"]  # the same takes, another sensor
     assert g["gap_unseen"] == pytest.approx(g["unseen"]["pred"]["mpjpe"] / g["seen"]["pred"]["mpjpe"])
     assert g["gap_novel_sensor"] == pytest.approx(g["novel_sensor"]["pred"]["mpjpe"] / g["fixed_sensor"]["pred"]["mpjpe"])
     assert "generalisation (Point2Pose_OT-CFM" in capsys.readouterr().out
+
+
+def test_tracking_protocol_rolls_out_from_noise_on_test_and_on_the_long_split(trained, data_root, capsys):
+    """After the main table: rollouts from noise on the test split (seen against unseen families) and on the long
+    split's chained takes, with the drift over 3 s spans, the error per second and per motion (--json too)."""
+    rep = sample.main(["--ckpt", str(trained / "best.pt"), "--data-root", data_root, "--steps", "1"])
+    tr, out = rep["tracking"], capsys.readouterr().out
+    assert "tracking (Point2Pose_OT-CFM, rollouts from noise" in out and "long split per motion" in out
+    assert tr["long"]["drift"]["span_frames"] == 3 * data.FPS_HZ
+    assert tr["long_vs_test"] == pytest.approx(tr["long"]["overall"]["pred"]["mpjpe"] / tr["test"]["mpjpe"])
+    assert tr["gap_unseen"] == pytest.approx(tr["unseen"]["pred"]["mpjpe"] / tr["seen"]["pred"]["mpjpe"])
+    long = data.make_dataset("toy", "long", 4, 64, size="tiny", root=data_root)
+    motions = set(long.sequence(0)["motion"])
+    assert set(tr["long"]["per_motion"]) == motions and len(motions) >= 2     # a chained take: several motions
+    frames = long.sequence(0)["pose"].shape[0]
+    assert len(tr["per_second_mpjpe"]) == math.ceil(frames / data.FPS_HZ)   # predicted frames t = 3 .. F-1
+    for v in (tr["test"], tr["long"]["overall"]["pred"]):
+        assert 0 < v["pa_mpjpe"] < v["mpjpe"]                                # the placement is part of MPJPE
+
+
+def test_pa_mpjpe_removes_a_similarity_and_beats_every_other_rotation():
+    """PA-MPJPE is 0 for a prediction that is the truth rotated, scaled and moved; for another prediction it is
+    the error after the best such transform, no worse than 2000 random rotations each with its best scale and shift."""
+    g = torch.Generator().manual_seed(0)
+    gt = torch.randn(3, 24, 3, generator=g, dtype=torch.float64) * 0.3
+    Q, _ = torch.linalg.qr(torch.randn(3, 3, 3, generator=g, dtype=torch.float64))
+    Q = Q * torch.sign(torch.linalg.det(Q))[:, None, None]              # proper rotations
+    moved = 1.3 * gt @ Q.transpose(-1, -2) + torch.tensor([0.5, -0.2, 0.1], dtype=torch.float64)
+    assert sample.pa_mpjpe(moved, gt) < 1e-6 and sample.pa_mpjpe(moved, gt) < sample.mpjpe(moved, gt)
+    pred = gt[:1] + 0.05 * torch.randn(1, 24, 3, generator=g, dtype=torch.float64)
+    pred = pred @ Q[0].T
+    p, t = pred[0] - pred[0].mean(0), gt[0] - gt[0].mean(0)
+    R, _ = torch.linalg.qr(torch.randn(2000, 3, 3, generator=g, dtype=torch.float64))
+    R = R * torch.sign(torch.linalg.det(R))[:, None, None]
+    pr = p @ R.transpose(-1, -2)                                        # (2000, J, 3)
+    s = (pr * t).sum((-2, -1)) / pr.pow(2).sum((-2, -1))                # the best scale for each rotation
+    brute = 1000 * (s[:, None, None] * pr - t).norm(dim=-1).mean(-1)
+    closed = sample.pa_mpjpe(pred, gt[:1])
+    assert closed <= brute.min() + 1e-9 and closed < sample.mpjpe(pred, gt[:1])
 
 
 def test_autoregressive_and_options(trained, data_root, capsys):
@@ -1512,7 +1669,7 @@ def test_autoregressive_and_options(trained, data_root, capsys):
     out = capsys.readouterr().out
     assert "drift:" in out and "T=4->3" in out and "N=32" in out and "Point2Pose_OT-CFM" in out
     d = rep["eval"]["drift"]
-    assert d["first30_mpjpe"] > 0 and d["ratio"] > 0
+    assert d["first_mpjpe"] > 0 and d["ratio"] > 0 and d["span_frames"] == 30
     # ar baselines start from the same initial frames: repeat-last stays at frame T-2
     res = sample.evaluate(sample._load(str(trained / "best.pt"), "cpu")[0],
                           sample.load_sequences(data.make_dataset("toy", "test", 4, 64, size="tiny", root=data_root)),

@@ -3,7 +3,7 @@ Train Point2Pose (WACV 2026) on the toy MVPose3D data, or on real data converted
 
     python train.py                             # OT-CFM, the cpu preset (about 15 minutes on 2 cores)
     python train.py --generative dm --out runs/dm
-    python train.py --preset paper              # Point2PoseConfig() as the paper writes it: lr 1e-4, 30 epochs
+    python train.py --preset paper              # Point2PoseConfig() as the paper writes it: lr 1e-4, 20 epochs
     python train.py --dry-run [flags]           # print the resolved config and exit
     python train.py --resume --out runs/dm      # continue runs/dm/last.pt exactly where it stopped
     python train.py --bench                     # step time, samples/s, GFLOP/s against the matmul peak
@@ -12,12 +12,12 @@ Train Point2Pose (WACV 2026) on the toy MVPose3D data, or on real data converted
 
 The optimisation is the paper's (subsec:exp_imple, sec:supp_exp_detail): AdamW, weight decay 1e-4,
 batch 32, T = 4, N = 256, I = 20, and "30 epochs, halving the learning rate after 20 epochs", i.e.
-the rate is halved after two thirds of the steps. The cpu preset (PRESETS, in this file) trains 9 epochs
+the rate is halved after two thirds of the steps; --preset paper trains MVPose3D's 20 epochs (MOVIN 60). The cpu preset (PRESETS, in this file) trains 9 epochs
 at 3e-4 and adds the history augmentations and the heading frame; each flag overrides the preset.
 The history augmentations are this file's training recipe (augment_history, own_error_history: not in
 the paper); the heading frame and its training jitter are the model's (point2pose.to_heading_frame).
 --model movin trains the baseline MOVIN (point2pose.Movin) with MOVIN_PRESETS instead: the paper's lr 1e-4
-and no schedule (sec:supp_exp_detail), 120 epochs with --preset paper; with --preset cpu the epochs are
+and no schedule (sec:supp_exp_detail), 60 epochs with --preset paper; with --preset cpu the epochs are
 chosen so that its run costs about the wall time of Point2Pose's default run (a MOVIN step is cheaper: one
 pass, no denoiser iterations), 15 epochs.
 Validation (and best.pt) uses the "val" split, whose subjects are neither trained on nor tested.
@@ -70,9 +70,9 @@ from point2pose import (FORMAT, CheckpointError, Point2PoseConfig, build_model, 
 # adds what makes a 15-minute run on a 2-core CPU learn the toy world and roll out stably; the README's
 # "Where the paper is ambiguous" gives each addition's measured effect.
 PRESETS = {
-    "paper": {},
+    "paper": dict(epochs=20),           # MVPose3D's budget (sec:supp_exp_detail), the toy being its miniature
     "cpu": dict(lr=3e-4,                # 9 epochs at 1e-4 learn too little; higher rates drift more in rollouts
-                epochs=9,               # about 15 minutes on the toy set
+                epochs=7,               # 1,904 steps: under 15 minutes on 2 cores
                 rotation_residual=False,  # at the noisy levels R_noisy is mostly noise to cancel (Denoiser)
                 history_noise_p=0.1,    # so a rollout can start from noise (tab:cmp_lack_prior)
                 history_jitter=0.01,    # the small offsets a rollout's own predictions carry
@@ -82,11 +82,11 @@ PRESETS = {
 }
 
 # MOVIN's presets replace PRESETS when model == "movin" (train.py --model movin): the paper trains it at lr 1e-4
-# with no schedule (sec:supp_exp_detail, 120 epochs on LiDARHuman26M and LIPD); "cpu" gives it the epochs that
+# with no schedule (sec:supp_exp_detail: 60 epochs on MVPose3D, whose budgets "paper" takes); "cpu" gives it the epochs that
 # cost about the wall time of Point2Pose's cpu preset, none of the Point2Pose additions (it has no such parts).
 MOVIN_PRESETS = {
-    "paper": dict(model="movin", epochs=120),
-    "cpu": dict(model="movin", epochs=15),
+    "paper": dict(model="movin", epochs=60),
+    "cpu": dict(model="movin", epochs=12),
 }
 
 
