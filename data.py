@@ -504,7 +504,8 @@ def walk_back_side(m):
     s = np.sin(w * m.t)
     if m.rng.random() < 0.5:                                        # backwards: the swing leg reaches behind
         for k, sg in ((m.L, 1), (m.R, -1)):
-            m.side(k, "hip", rx=0.35 * a * np.clip(sg * s, 0, 1) - 0.15), m.side(k, "knee", rx=0.8 * a * np.clip(sg * s, 0, 1) + 0.1)
+            swing = np.clip(sg * s, 0, 1)
+            m.side(k, "hip", rx=0.35 * a * swing - 0.15), m.side(k, "knee", rx=0.8 * a * swing + 0.1)
             m.side(k, "shoulder", rx=-0.25 * a * sg * s, ry=1.35)
         m.spine(rx=0.1)
         m.xy[:, 1] = 0.5 * a * (m.t - m.t[0])                       # +y: behind the facing direction
@@ -1117,7 +1118,7 @@ SEQ_FAMILIES = FAMILIES + (CHAIN,)
 SIZES = {
     "tiny": dict(train=(1, 2), train_takes=8, frames=12, val=(41,), test=(43,), test_takes=1, test_frames=12,
                  val_frames=12, families=("walking_in_place", "kick", "sit_to_stand", "free_motion", "spin"),
-                 scale=0.4, train_chains=1, val_chains=0, long_takes=1, chain_frames=110),
+                 scale=0.4, train_chains=0, val_chains=0, long_takes=1, chain_frames=110),
     "default": dict(train=TRAIN_SUBJECTS, train_takes=440, frames=16, val=VAL_SUBJECTS, test=TEST_SUBJECTS,
                     test_takes=1, test_frames=64, val_frames=32, families=FAMILIES, scale=0.5, train_chains=10,
                     val_chains=1, long_takes=2, chain_frames=300),
@@ -1196,7 +1197,8 @@ def _build_job(args):
     if a == CHAIN:
         local_R, _, P, G, motion = make_chain(subject, take, F, chain_families(size, split, take), seed, radius)
     else:
-        (local_R, _, P, G), motion = make_motion(a, subject, take, F, seed, radius=radius), np.full(F, FAMILIES.index(a))
+        local_R, _, P, G = make_motion(a, subject, take, F, seed, radius=radius)
+        motion = np.full(F, FAMILIES.index(a))
     ends = capsule_ends(P, G, subject["scale"])                    # (F, C, 2, 3)
     rng = np.random.default_rng([seed, sid, SEQ_FAMILIES.index(a), take, SPLITS.index(split)])
     kind = {"train": "train", "novel_sensor": "novel"}.get(split, "fixed")

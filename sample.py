@@ -1,13 +1,16 @@
 """
 Evaluate Point2Pose checkpoints on the test split (toy subjects 43-46, never used for training or for choosing
-the checkpoint): MPJPE (mm) and angular error (deg), overall and per action family, beside two trivial
-baselines on the same frames (repeat the last history frame; constant-velocity extrapolation
-2 x_{t-1} - x_{t-2}), so the reader sees what the cloud adds. On the toy data it then prints the two
-generalisation protocols: seen vs unseen action families, and fixed sensor 0 vs novel sensor poses.
+the checkpoint): MPJPE (mm), PA-MPJPE (after Procrustes alignment, not in the paper) and angular error (deg),
+overall and per action family, beside two trivial baselines on the same frames (repeat the last history frame;
+constant-velocity extrapolation 2 x_{t-1} - x_{t-2}), so the reader sees what the cloud adds. On the toy data it
+then prints the two generalisation protocols (seen vs unseen action families, fixed sensor 0 vs novel sensor
+poses) and tracking, the live-capture case: rollouts from noise on the test split and on the long split's 10 s
+chained takes, with their drift (last 3 s against first 3 s), error per second and per motion.
 
     python sample.py --ckpt out/best.pt                                  # GT history (tab:cmp_baselines)
     python sample.py --ckpt out/best.pt --history ar --infer-frames 3    # own predictions (tab:cmp_baselines_ar)
     python sample.py --ckpt out/best.pt --history ar --init noise        # no initial pose (tab:cmp_lack_prior)
+    python sample.py --ckpt out/best.pt --split val --history ar --init noise   # the same on val, to choose settings
     python sample.py --ckpt out/best.pt --points 32                      # novel sensor (tab:cmp_novel_sensor)
     python sample.py --ckpt out/best.pt --noise 0.01                     # noisy clouds (tab:cmp_noisy)
     python sample.py --ckpt out/best.pt --tables                         # all one-checkpoint tables
@@ -54,7 +57,8 @@ NAMES = {"dm": "Point2Pose_DM", "cfm": "Point2Pose_OT-CFM", "movin": "MOVIN"}   
 # Mirrors train.PRESETS["cpu"], train.py's default (sample.py does not import train.py): the model of --bench
 # without --ckpt, and the config the reference row of a --table is nearest to.
 CPU_PRESET = dict(lr=3e-4, epochs=7, rotation_residual=False, history_noise_p=0.1, history_jitter=0.01,
-                  history_turn_p=0.2, train_i_closed=False, heading_frame=True, heading_jitter=0.3)
+                  history_turn_p=0.4, history_self_p=0.5, train_i_closed=False, heading_frame=True,
+                  heading_jitter=0.3)
 # The ablations' row names (field, value): (e) also drops the heading frame, which reads its angle from the
 # history (to_heading_frame); "Ours w/o heading frame" (not in the paper) isolates that part.
 ABLATIONS = {("no_global", True): "(a) w/o global feature", ("no_local", True): "(b) w/o local feature",
@@ -450,15 +454,14 @@ def print_tracking(tr, name):
                                                              for k in ("pa_mpjpe", "angular"))
                   + (f"{ratio:>8.2f}" if ratio else ""))
     print("  long split, MPJPE in each second (mm): " + " ".join(f"{v:.0f}" for v in tr["per_second_mpjpe"]))
-    print(f"  long split per motion (MPJPE / PA-MPJPE mm / Ang. Err deg):  {'model':>8}{'repeat last':>22}")
+    print("  long split per motion (MPJPE / PA-MPJPE mm / Ang. Err deg):")
     for a, v in tr["long"]["per_motion"].items():
-        print(f"    {a:<33}" + "".join(f"{v[k]['mpjpe']:>8.1f} /{v[k]['pa_mpjpe']:>5.1f} /{v[k]['angular']:>5.1f}"
-                                        for k in ("pred", "repeat_last")))
+        print(f"    {a:<33}{v['pred']['mpjpe']:>8.1f} /{v['pred']['pa_mpjpe']:>6.1f} /{v['pred']['angular']:>5.1f}")
 
 
 def print_generalisation(g, name, history):
     print(f"\ngeneralisation ({name}, {history} history; gap = MPJPE ratio)")
-    print(f"  {'frames':<46}{'MPJPE (mm)':>12}{'Ang. Err':>10}{'repeat last':>13}{'gap':>7}")
+    print(f"  {'frames':<46}{'MPJPE (mm)':>12}{'PA-MPJPE':>10}{'Ang. Err':>10}{'repeat last':>13}{'gap':>7}")
     rows = (("seen", "seen families (train and val have them)"), ("unseen", "unseen families " + ", ".join(
         a.split("_")[0] for a in data.UNSEEN_ACTIONS)), ("fixed_sensor", "fixed sensor 0, the same takes"),
             ("novel_sensor", "novel sensors (azimuth band, tripod height)"))
@@ -467,7 +470,7 @@ def print_generalisation(g, name, history):
         if v is None:
             continue
         gap = g.get(f"gap_{key}")
-        print(f"  {label[:45]:<46}{v['pred']['mpjpe']:>12.2f}{v['pred']['angular']:>10.2f}"
+        print(f"  {label[:45]:<46}{v['pred']['mpjpe']:>12.2f}{v['pred']['pa_mpjpe']:>10.2f}{v['pred']['angular']:>10.2f}"
               f"{v['repeat_last']['mpjpe']:>13.2f}" + (f"{gap:>7.2f}" if gap else ""))
 
 

@@ -612,7 +612,7 @@ def test_the_configs_defaults_are_the_papers_model_and_the_cpu_preset_lists_its_
         (4, 256, 24, 20, 1e-4, 1e-4, 32, 30)                       # subsec:exp_imple, sec:supp_exp_detail
     assert cfg.rotation_residual and cfg.train_i_closed and cfg.eta == 1   # eq:rotation_attn; i ~ U[0, I]; sigma_t
     assert not (cfg.heading_frame or cfg.history_noise_p or cfg.history_jitter or cfg.history_turn_p or cfg.history_self_p)
-    assert train.PRESETS["paper"] == {}
+    assert train.PRESETS["paper"] == {"epochs": 20} and train.MOVIN_PRESETS["paper"]["epochs"] == 60   # MVPose3D's
     cpu = Point2PoseConfig(**train.PRESETS["cpu"])
     differ = {f.name for f in dataclasses.fields(cfg) if getattr(cfg, f.name) != getattr(cpu, f.name)}
     assert differ == set(train.PRESETS["cpu"])
@@ -1223,7 +1223,7 @@ def test_dataset_items_have_the_documented_shapes(tiny_train):
     assert item["center"].shape == (4, 3) and item["history"].shape == (3, 24, 9) and item["target"].shape == (24, 9)
     torch.testing.assert_close(item["points"].mean(1), torch.zeros(4, 3), atol=1e-5, rtol=0)
     assert isinstance(item["sequence"], int) and item["action"] in ds.actions and item["frame"] == 3
-    assert ds.parents == data.PARENTS and ds.J == 24 and len(ds.actions) == 19
+    assert ds.parents == data.PARENTS and ds.J == 24 and len(ds.actions) == 19 + 8 + 1   # + chained takes
     nxt = ds[1]                                                    # consecutive windows of one sequence
     assert nxt["sequence"] == item["sequence"] and nxt["frame"] == 4
     torch.testing.assert_close(nxt["history"][:2], item["history"][1:])
@@ -1268,8 +1268,7 @@ def test_splits_have_disjoint_subjects_and_training_never_sees_the_unseen_famili
 
 def test_the_long_split_is_chained_takes_of_the_test_subjects_some_with_the_unseen_families(tiny_root, tiny_train):
     seen = {m for k in range(tiny_train.num_sequences) for m in tiny_train.sequence(k)["motion"]}
-    assert data.CHAIN in {tiny_train.sequence(k)["action"] for k in range(tiny_train.num_sequences)}
-    assert not seen & set(data.UNSEEN_ACTIONS)                      # no training frame, chained ones included
+    assert not seen & set(data.UNSEEN_ACTIONS)                      # no training frame
     long = data.ToyMVPose3D("long", T=4, N=64, size="tiny", root=tiny_root)
     subjects = {long.sequence(k)["subject"] for k in range(long.num_sequences)}
     assert subjects <= set(data.TEST_SUBJECTS) and not subjects & set(data.TRAIN_SUBJECTS + data.VAL_SUBJECTS)
@@ -1544,7 +1543,7 @@ def test_help_lists_every_config_field(capsys):
 def test_preset_paper_and_dry_run_print_the_resolved_config_without_loading_data(tmp_path, capsys):
     root, out = tmp_path / "cache", tmp_path / "run"
     cfg = train.main(["--dry-run", "--preset", "paper", "--data-root", str(root), "--out", str(out)])
-    assert cfg == Point2PoseConfig() and "lr = 0.0001" in capsys.readouterr().out
+    assert cfg == Point2PoseConfig(epochs=20) and "lr = 0.0001" in capsys.readouterr().out   # MVPose3D's 20 epochs
     cfg = train.main(["--dry-run", "--lr", "5e-4", "--data-root", str(root), "--out", str(out)])
     assert cfg == Point2PoseConfig(**{**train.PRESETS["cpu"], "lr": 5e-4})   # the cpu preset, then flags
     assert not root.exists() and not out.exists()
@@ -1590,7 +1589,7 @@ def test_end_to_end(trained, data_root, tmp_path, capsys):
     assert png.stat().st_size > 10_000 and gif.stat().st_size > 1_000
     report = json.loads(js.read_text())
     ov = report["eval"]["overall"]
-    assert report["eval"]["frames"] == 4 * (12 - 3)  # tiny: 4 held-out sequences of 12 frames
+    assert report["eval"]["frames"] == 5 * (12 - 3)  # tiny: 5 held-out sequences of 12 frames
     for k in ("pred", "repeat_last", "const_vel"):
         assert 0 < ov[k]["mpjpe"] < 5000 and 0 <= ov[k]["angular"] <= 180
     # the printed number is the json's

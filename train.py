@@ -76,7 +76,8 @@ PRESETS = {
                 rotation_residual=False,  # at the noisy levels R_noisy is mostly noise to cancel (Denoiser)
                 history_noise_p=0.1,    # so a rollout can start from noise (tab:cmp_lack_prior)
                 history_jitter=0.01,    # the small offsets a rollout's own predictions carry
-                history_turn_p=0.2,     # so a rollout that loses its heading reads it back from the cloud
+                history_turn_p=0.4,     # so a rollout that loses its heading reads it back from the cloud
+                history_self_p=0.5,     # histories that carry the model's own errors (chosen on val rollouts)
                 train_i_closed=False,   # train on the levels the sampler visits
                 heading_frame=True, heading_jitter=0.3),   # one frame per window, its heading removed
 }
