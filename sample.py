@@ -896,14 +896,15 @@ def draw_gif(path, res, seqs, parents, name, baseline=None):
 
 def plot_drift(ev, baseline, args):
     """--plot-drift: the rollout error of the model, of --baseline-ckpt (at its own T) and of the two trivial
-    baselines against frame index; the curves for --json."""
+    baselines (not from noise) against frame index; the curves for --json."""
     T1 = args.infer_frames or ev.cfg.T
     _, res, _ = ev("ar", args.init, T1, args.points, args.noise, args.split)
     curves = {f"{NAMES[ev.method]} (T={ev.cfg.T} -> T={T1})": drift_curve(res, "pred")}
     if baseline is not None:
         curves[f"{NAMES[baseline.method]} (T={baseline.cfg.T})"] = drift_curve(
             baseline("ar", args.init, None, None, args.noise, args.split)[1], "pred")
-    curves.update({"repeat last frame": drift_curve(res, "repeat_last"), "constant velocity": drift_curve(res, "const_vel")})
+    if args.init != "noise":  # from noise the trivial baselines would extrapolate the noise
+        curves.update({"repeat last frame": drift_curve(res, "repeat_last"), "constant velocity": drift_curve(res, "const_vel")})
     try:
         data.save_drift_png(args.plot_drift, curves, f"rollouts on the {args.split} split (own predictions as history, init "
                             f"{args.init}):\nmean and interquartile range over the sequences")

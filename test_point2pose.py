@@ -2364,6 +2364,11 @@ def test_drift_plot_has_a_curve_per_model_and_trivial_baseline(trained, movin_tr
     c = curves["repeat last frame"]
     assert c["t"] == list(range(3, 12)) and all(lo <= hi for lo, hi in zip(c["q25"], c["q75"]))
     assert open(tmp_path / "drift.png", "rb").read(4) == b"\x89PNG"
+    rep = sample.main(["--ckpt", str(trained / "best.pt"), "--plot-drift", str(tmp_path / "noise.png"), "--split",
+                       "long", "--history", "ar", "--init", "noise", "--data-root", data_root, "--steps", "1",
+                       "--no-generalisation"])
+    assert list(rep["drift_curves"]) == ["Point2Pose_OT-CFM (T=4 -> T=4)"]   # no baseline extrapolating noise
+    assert rep["eval"]["split"] == "long" and rep["drift_curves"][list(rep["drift_curves"])[0]]["t"][-1] == 109
 
 
 def test_gif_with_a_baseline_checkpoint_shows_the_two_models_side_by_side(trained, movin_trained, data_root, tmp_path):

@@ -1,7 +1,7 @@
 """
 Train Point2Pose (WACV 2026) on the toy MVPose3D data, or on real data converted to npz.
 
-    python train.py                             # OT-CFM, the cpu preset (about 15 minutes on 2 cores)
+    python train.py                             # OT-CFM, the cpu preset (about 10 minutes on 2 cores)
     python train.py --generative dm --out runs/dm
     python train.py --preset paper              # Point2PoseConfig() as the paper writes it: lr 1e-4, 20 epochs
     python train.py --dry-run [flags]           # print the resolved config and exit
@@ -12,14 +12,15 @@ Train Point2Pose (WACV 2026) on the toy MVPose3D data, or on real data converted
 
 The optimisation is the paper's (subsec:exp_imple, sec:supp_exp_detail): AdamW, weight decay 1e-4,
 batch 32, T = 4, N = 256, I = 20, and "30 epochs, halving the learning rate after 20 epochs", i.e.
-the rate is halved after two thirds of the steps; --preset paper trains MVPose3D's 20 epochs (MOVIN 60). The cpu preset (PRESETS, in this file) trains 9 epochs
-at 3e-4 and adds the history augmentations and the heading frame; each flag overrides the preset.
+the rate is halved after two thirds of the steps; --preset paper trains MVPose3D's 20 epochs (MOVIN 60).
+The cpu preset (PRESETS, in this file) trains 7 epochs at 3e-4 and adds the history augmentations (own-error
+histories among them, chosen by val rollouts from noise) and the heading frame; each flag overrides the preset.
 The history augmentations are this file's training recipe (augment_history, own_error_history: not in
 the paper); the heading frame and its training jitter are the model's (point2pose.to_heading_frame).
 --model movin trains the baseline MOVIN (point2pose.Movin) with MOVIN_PRESETS instead: the paper's lr 1e-4
 and no schedule (sec:supp_exp_detail), 60 epochs with --preset paper; with --preset cpu the epochs are
 chosen so that its run costs about the wall time of Point2Pose's default run (a MOVIN step is cheaper: one
-pass, no denoiser iterations), 15 epochs.
+pass, no denoiser iterations), 12 epochs.
 Validation (and best.pt) uses the "val" split, whose subjects are neither trained on nor tested.
 Every field of Point2PoseConfig is a flag (its range and choices from the field's metadata); the resolved
 config is printed at start and stored in the checkpoint, which is a plain dict read back with
@@ -67,12 +68,12 @@ from point2pose import (FORMAT, CheckpointError, Point2PoseConfig, build_model, 
 # The training recipe: not in the paper
 # =============================================================================
 # Point2PoseConfig() is the paper's model as literally as the text allows. PRESETS["cpu"], train.py's default,
-# adds what makes a 15-minute run on a 2-core CPU learn the toy world and roll out stably; the README's
+# adds what makes a run of under 15 minutes on a 2-core CPU learn the toy world and track it from noise; the README's
 # "Where the paper is ambiguous" gives each addition's measured effect.
 PRESETS = {
     "paper": dict(epochs=20),           # MVPose3D's budget (sec:supp_exp_detail), the toy being its miniature
     "cpu": dict(lr=3e-4,                # 9 epochs at 1e-4 learn too little; higher rates drift more in rollouts
-                epochs=7,               # 1,904 steps: under 15 minutes on 2 cores
+                epochs=7,               # 1,897 steps: under 15 minutes on 2 cores
                 rotation_residual=False,  # at the noisy levels R_noisy is mostly noise to cancel (Denoiser)
                 history_noise_p=0.1,    # so a rollout can start from noise (tab:cmp_lack_prior)
                 history_jitter=0.01,    # the small offsets a rollout's own predictions carry
