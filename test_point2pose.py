@@ -2618,6 +2618,13 @@ def test_ctrl_c_is_one_line_of_what_was_saved_and_exit_code_130(tmp_path, capsys
     assert sorted(os.listdir(tmp_path)) == ["a.npz", "m.json", "ours.pt", "test.npz"]
 
 
+def _terminal_popen(argv):
+    """argv started as from a terminal, in a process group of its own: with SIGINT at its default (a process started
+    from a background job inherits SIGINT ignored, and a Ctrl-C test would then test nothing)."""
+    return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+
+
 def _children(pid):
     try:
         with open(f"/proc/{pid}/task/{pid}/children") as f:
@@ -2630,8 +2637,7 @@ def _children(pid):
 @pytest.mark.skipif(not os.path.exists(f"/proc/{os.getpid()}/task/{os.getpid()}/children"), reason="needs Linux /proc")
 def test_ctrl_c_in_the_builds_worker_pool_is_one_line_without_a_traceback(tmp_path):
     """A real Ctrl-C reaches the whole process group (the terminal's): the build's workers ignore it."""
-    p = subprocess.Popen([sys.executable, os.path.join(HERE, "data.py"), "--build", "--root", tmp_path / "cache"],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    p = _terminal_popen([sys.executable, os.path.join(HERE, "data.py"), "--build", "--root", tmp_path / "cache"])
     t0 = time.time()
     while len(_children(p.pid)) < 2 and time.time() - t0 < 120:    # the two workers render
         time.sleep(0.05)
@@ -2901,9 +2907,8 @@ def test_ctrl_c_during_a_step_is_one_line_exit_130_and_resumes_exactly(tmp_path,
 
 @pytest.mark.slow
 def test_a_real_ctrl_c_twice_ends_train_py_with_one_line_and_no_traceback(tmp_path, data_root):
-    p = subprocess.Popen([sys.executable, os.path.join(HERE, "train.py"), "--threads", "1",
-                          *train_args(tmp_path / "out", data_root, "--epochs", "500", "--eval-every", "1000")],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    p = _terminal_popen([sys.executable, os.path.join(HERE, "train.py"), "--threads", "1",
+                         *train_args(tmp_path / "out", data_root, "--epochs", "500", "--eval-every", "1000")])
     for line in p.stdout:                                             # the terminal's Ctrl-C: the process group
         if line.startswith("baselines"):
             break
