@@ -184,6 +184,12 @@ _FREE_ARMS = ("walking_in_place", "kick", "sit_to_stand", "jump_rotate_180", "le
               "running_circle", "kneel", "jogging", "walk_back_side")
 
 
+def _smoothstep(s):
+    """0 below 0, 1 above 1, and 3 s^2 - 2 s^3 between: a ramp with no jump in its slope."""
+    s = np.clip(s, 0, 1)
+    return s * s * (3 - 2 * s)
+
+
 def _bump(u, a, b):
     """A smooth bump on phase u in [0, 1): 0 outside [a, b], 1 at its middle."""
     return np.sin(np.pi * np.clip((u - a) / (b - a), 0, 1)) ** 2
@@ -310,7 +316,7 @@ def jump_rotate_180(m):
     m.both("hip", rx=-0.9 * crouch), m.both("knee", rx=1.5 * crouch), m.spine(rx=0.3 * crouch)
     m.both("shoulder", rx=0.6 * crouch - 1.0 * _bump(u, 0.3, 0.65), ry=1.3)
     m.lift += 0.25 * m.amp * np.sin(np.pi * fl) * (fl > 0) * (fl < 1)
-    m.yaw += np.pi * (np.floor(m.t / P) + fl * fl * (3 - 2 * fl))
+    m.yaw += np.pi * (np.floor(m.t / P) + _smoothstep(fl))
 
 
 def leg_gymnastics(m):
@@ -411,11 +417,6 @@ def free_motion(m):
 # reaching to the floor, deep squats and lunges, jogging on curved paths with reversals, walking backwards or
 # sideways, hops and jumps with arm swings, and dance mixing them. Seen families: training takes use them.
 
-def _smoothstep(s):
-    s = np.clip(s, 0, 1)
-    return s * s * (3 - 2 * s)
-
-
 def _spin_turns(m, rate=1.05):
     """Bursts of one or two turns on the spot; returns the bump (F,) that is 1 mid-turn. The turn's peak rate is
     `rate` turns per unit of the action's clock, so at the fastest tempo (1.4x) at most about 1.5 turns a second."""
@@ -485,7 +486,6 @@ def _path(m, v, turn):
     head = np.cumsum(turn * dt)
     m.yaw += head
     m.xy += np.cumsum(v[:, None] * dt[:, None] * np.stack([np.sin(head), -np.cos(head)], -1), 0)
-    return head
 
 
 def jogging(m):
@@ -657,8 +657,8 @@ def make_chain(subject, take, n_frames, families=None, seed=0, radius=1.0, fps=F
         n = min(int(rng.uniform(1.5, 3.5) * fps) + blend, n_frames - start)
         m, _ = motion_take(a, subject, 10 ** 6 + 1000 * take + k, n, seed, fps=fps)   # no plain take's stream
         d, pos = m.xy[-1] - m.xy[0], vel[:start].sum(0)
-        if np.linalg.norm(d) > 1e-6:                                # at most 1 m a motion, headed toward the centre
-            m.xy *= min(1.0, 1.0 / np.linalg.norm(d))
+        if (move := np.linalg.norm(d)) > 1e-6:                      # at most 1 m a motion, headed toward the centre
+            m.xy *= min(1.0, 1.0 / move)
             goal = rng.normal(0, 0.3, 2) - pos
             turn = np.arctan2(goal[1], goal[0]) - np.arctan2(d[1], d[0])
         else:                                                       # on the spot: face about the same way

@@ -354,6 +354,7 @@ class Evaluator:
     def __init__(self, path, model, cfg, ckpt, args, device, keep=True, tag=""):
         self.path, self.model, self.cfg, self.ckpt, self.args, self.device = path, model, cfg, ckpt, args, device
         self.run, self.keep, self.tag, self.cache = ckpt.get("run", {}), keep, tag, {}
+        self.toy = (args.dataset or self.run.get("dataset", "toy")) == "toy"   # the toy world and its splits
         self.method = process(cfg) if cfg.model == "movin" else args.method or cfg.generative
         self.steps = None if cfg.model == "movin" else args.steps   # MOVIN samples in one pass
 
@@ -399,20 +400,27 @@ def generalisation(ev, history="gt", T1=None):
     """The two generalisation protocols of the toy world, on one history mode:
     seen vs unseen action families (data.UNSEEN_ACTIONS: never in training or validation), on the test split;
     fixed sensor 0 vs novel sensors (data.NOVEL_AZIMUTH, tripod height: no training take used such a pose), on
-    the same takes (the novel_sensor split holds each test subject's first take of every family).
+    the same takes (the novel_sensor split holds subject 43's test takes).
     The gap is the ratio of the two MPJPEs. Returns a dict, or None for data without these splits."""
-    if (ev.args.dataset or ev.run.get("dataset", "toy")) != "toy":
+    if not ev.toy:
         return None
     _, res, seqs = ev(history, T1=T1)
     _, res_n, seqs_n = ev(history, T1=T1, split="novel_sensor")
     novel_names = {s["name"] for s in seqs_n}
-    out = {"seen": subset_metrics(res, seqs, lambda s: s["action"] not in data.UNSEEN_ACTIONS),
-           "unseen": subset_metrics(res, seqs, lambda s: s["action"] in data.UNSEEN_ACTIONS),
-           "fixed_sensor": subset_metrics(res, seqs, lambda s: s["name"] in novel_names),
+    out = {**seen_and_unseen(res, seqs), "fixed_sensor": subset_metrics(res, seqs, lambda s: s["name"] in novel_names),
            "novel_sensor": subset_metrics(res_n, seqs_n, lambda s: True)}
-    for a, b in (("unseen", "seen"), ("novel_sensor", "fixed_sensor")):
-        if out[a] and out[b]:
-            out[f"gap_{a}"] = out[a]["pred"]["mpjpe"] / out[b]["pred"]["mpjpe"]
+    if out["novel_sensor"] and out["fixed_sensor"]:
+        out["gap_novel_sensor"] = out["novel_sensor"]["pred"]["mpjpe"] / out["fixed_sensor"]["pred"]["mpjpe"]
+    return out
+
+
+def seen_and_unseen(res, seqs):
+    """The evaluated frames of the seen and of the unseen families (data.UNSEEN_ACTIONS), and where both have
+    frames their gap, the ratio of their MPJPEs ("gap_unseen")."""
+    out = {"seen": subset_metrics(res, seqs, lambda s: s["action"] not in data.UNSEEN_ACTIONS),
+           "unseen": subset_metrics(res, seqs, lambda s: s["action"] in data.UNSEEN_ACTIONS)}
+    if out["seen"] and out["unseen"]:
+        out["gap_unseen"] = out["unseen"]["pred"]["mpjpe"] / out["seen"]["pred"]["mpjpe"]
     return out
 
 
@@ -424,16 +432,14 @@ def tracking(ev, T1=None):
     poses N(0, I)) on the test split, seen against unseen families, and on the long split's 10 s chained takes:
     their error against the test split's, the drift (last 3 s against first 3 s), the error in each second and per
     motion. Returns a dict, or None for data without the long split."""
-    if (ev.args.dataset or ev.run.get("dataset", "toy")) != "toy":
+    if not ev.toy:
         return None
     s_test, res, seqs = ev("ar", "noise", T1)
     s_long, res_l, _ = ev("ar", "noise", T1, split="long")
-    seen = subset_metrics(res, seqs, lambda s: s["action"] not in data.UNSEEN_ACTIONS)
-    unseen = subset_metrics(res, seqs, lambda s: s["action"] in data.UNSEEN_ACTIONS)
+    fam = seen_and_unseen(res, seqs)
     e, sec = frame_errors(res_l["pred"], res_l["gt"]), res_l["t"] // data.FPS_HZ
     test, long = s_test["overall"]["pred"], s_long["overall"]["pred"]
-    return {"test": test, "seen": seen, "unseen": unseen,
-            "gap_unseen": unseen["pred"]["mpjpe"] / seen["pred"]["mpjpe"] if seen and unseen else None,
+    return {"test": test, **fam, "gap_unseen": fam.get("gap_unseen"),
             "long": s_long, "long_vs_test": long["mpjpe"] / test["mpjpe"],
             "per_second_mpjpe": [float(e[sec == k].mean()) for k in sec.unique().tolist()]}
 
@@ -691,7 +697,7 @@ def make_table(kind, groups, ref, args):
 
 def table_title(kind, ours):
     """The table's title, with the reference's name and data."""
-    where = "toy MVPose3D" if (ours.args.dataset or ours.run.get("dataset", "toy")) == "toy" else ours.args.dataset
+    where = "toy MVPose3D" if ours.toy else ours.args.dataset
     title = TABLES[kind].title.format(name=NAMES[ours.method]) + f", {where}"
     if kind == "cmp_lack_prior":
         p = ours.cfg.history_noise_p
