@@ -60,9 +60,6 @@ class Point2PoseConfig:
                        choices=("cosine", "linear"))
     eta: float = _f(1.0, "eta: DDIM eta; 1.0 is sigma_t as eq:dm_inference_perturb_coord writes it", lo=0, hi=1)
     sigma: float = _f(0.01, "sigma: OT-CFM fixed noise sigma (Noise perturbation mechanism)", lo=0)
-    cfm_sampler: str = _f("literal", "OT-CFM sampler. 'literal': eq:cfm_inference_perturb, fresh noise per window; "
-                                     "'literal_batch_ot': OT-paired over the batch; 'euler': the ODE (see sample)",
-                          choices=("literal", "literal_batch_ot", "euler"))
     rotation_residual: bool = _f(True, "eq:rotation_attn's R_noisy + f (the CPU preset turns it off)")
     train_i_closed: bool = _f(True, "training i uniform on [0, I] as written; False: the levels sampling visits")
     # not in the paper: the heading frame (to_heading_frame)
@@ -617,7 +614,7 @@ class Point2Pose(nn.Module):
         """alg:algorithm_inference (DM) and eq:cfm_inference_perturb (OT-CFM): X_pred (B, J, 9) from noise.
         F_px once; the J chain to its end, then the R chain, whose level i reads J_pred_i (eq:rotation_attn); ablation
         (f): one chain. steps in [1, I] (None: I): DM takes a DDIM subsequence of the levels, OT-CFM t = k / steps;
-        noise per window (`window_noise`; "literal_batch_ot": paired over the batch); non-finite output: ValueError."""
+        noise per window (`window_noise`); non-finite output: ValueError."""
         cfg, method, steps = self.cfg, method or self.cfg.generative, self.cfg.I if steps is None else steps
         if method not in ("dm", "cfm"):
             raise ValueError(f"method must be 'dm' or 'cfm', got {method!r}")
@@ -629,8 +626,8 @@ class Point2Pose(nn.Module):
         if cfg.regression:
             x = self.denoise(torch.zeros(len(f_px), cfg.J, 9, device=f_px.device), f_px, 0)
         else:
-            # X_I (DM) or X_0 (OT-CFM), then per step: DM one noise; literal OT-CFM (eps, Z_0) but at the end
-            n = 1 + steps if method == "dm" else 1 if cfg.cfm_sampler == "euler" else 2 * steps - 1
+            # X_I (DM) or X_0 (OT-CFM), then per step: DM one noise; OT-CFM (eps, Z_0) but at the end
+            n = 1 + steps if method == "dm" else 2 * steps - 1
             noise = window_noise(len(f_px), n, cfg.J, generator, f_px.device)   # (n, B, J, 9)
             levels = (torch.linspace(cfg.I, 0, steps + 1).round().long().tolist() if method == "dm"
                       else [k * cfg.I / steps for k in range(steps)] + [cfg.I])
@@ -651,10 +648,9 @@ class Point2Pose(nn.Module):
     def denoising_chain(self, denoiser, keys, noise, levels, method):
         """One loop of alg:algorithm_inference: from x = noise[0], at each level i_k the prediction
         pred_k = denoiser(x, keys[k], e_{i_k}) (keys[k]: `Denoiser.keys` of level k's context), then the step to i_{k+1}.
-        DM: ddim_step (eq:dm_inference_perturb_coord, _rotation) with noise[k+1]. OT-CFM "literal": x =
-        Perturb_OT-CFM(pred_k, i_{k+1}) (eq:cfm_inference_perturb), fresh eps = noise[2k+1], Z_0 = noise[2k+2] (one
-        window's OT plan is that pair); "literal_batch_ot": Z_0 OT-paired with the batch's pred_k (`ot_pair`); "euler":
-        x + (t' - t) (pred_k - x) / (1 - t), the ODE step with the noise kept. -> the predictions (S, B, J, d_x)."""
+        DM: ddim_step (eq:dm_inference_perturb_coord, _rotation) with noise[k+1]. OT-CFM: x = Perturb_OT-CFM(pred_k,
+        i_{k+1}) (eq:cfm_inference_perturb), fresh eps = noise[2k+1], Z_0 = noise[2k+2] (one window's OT plan is that
+        pair). -> the predictions (S, B, J, d_x)."""
         cfg, x, preds, abar = self.cfg, noise[0], [], self.abar.tolist()
         e = embeddings(torch.tensor(levels[:-1], dtype=torch.float32, device=x.device), cfg.J)   # (S, J, 6)
         for k, i in enumerate(levels[:-1]):
@@ -662,13 +658,8 @@ class Point2Pose(nn.Module):
             pred, nxt = preds[-1], levels[k + 1]
             if method == "dm":
                 x = ddim_step(x, pred, abar[i], abar[nxt], cfg.eta, noise[k + 1])
-            elif cfg.cfm_sampler == "euler":
-                x = x + (nxt - i) / (cfg.I - i) * (pred - x)
             elif k < len(levels) - 2:                                     # the last level returns pred
-                eps, z0 = noise[2 * k + 1], noise[2 * k + 2]
-                if cfg.cfm_sampler == "literal_batch_ot":
-                    z0 = z0[ot_pair(z0.flatten(1), pred.flatten(1))]
-                x = cfm_perturb(z0, pred, nxt / cfg.I, cfg.sigma, eps)
+                x = cfm_perturb(noise[2 * k + 2], pred, nxt / cfg.I, cfg.sigma, noise[2 * k + 1])   # Z_0, eps
         return torch.stack(preds)
 
 

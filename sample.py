@@ -548,7 +548,7 @@ ONE_CHECKPOINT = ("cmp_baselines", "cmp_baselines_ar", "cmp_lack_prior", "cmp_no
 # The config fields in which the rows of a table may differ from Ours, the seed aside (MOVIN rows differ from the
 # first MOVIN row in none); a run that differs in another field is no row of that table: its comparison would mix
 # two changes. The tables not named: the seeds of one config.
-PROCESS_FIELDS = ("generative", "schedule", "eta", "sigma", "cfm_sampler")
+PROCESS_FIELDS = ("generative", "schedule", "eta", "sigma")
 ROW_FIELDS = {"cmp_baselines": PROCESS_FIELDS, "cmp_baselines_ar": PROCESS_FIELDS, "t": ("T",), "sparse": ("N", "G", "M"),
               "ablation": SWITCHES + ("heading_frame",), "supp_ablation": SWITCHES + ("heading_frame",),
               "additions": tuple(CPU_PRESET) + ("history_self_p",)}

@@ -422,19 +422,19 @@ def test_denoise_is_the_coordinate_denoiser_then_the_rotation_denoiser_on_its_j_
         assert torch.allclose(model.denoise(X, f_px, i), torch.cat([j_pred, r_pred], -1), atol=1e-6)
 
 
-@pytest.mark.parametrize("generative,cfm_sampler", [("dm", "literal"), ("cfm", "literal"), ("cfm", "euler")])
-def test_sample_is_the_j_chain_to_its_end_then_the_r_chain_on_its_j_preds(generative, cfm_sampler):
+@pytest.mark.parametrize("generative", ["dm", "cfm"])
+def test_sample_is_the_j_chain_to_its_end_then_the_r_chain_on_its_j_preds(generative):
     """alg:algorithm_inference written out: F_px once; the J chain from J_I ~ N(0, I) to its end by
-    eq:dm_inference_perturb_coord (DM) or eq:cfm_inference_perturb (OT-CFM, i = 0 is noise; euler: the ODE step);
+    eq:dm_inference_perturb_coord (DM) or eq:cfm_inference_perturb (OT-CFM, i = 0 is noise);
     then the R chain the same way, its denoiser at level i reading the J chain's J_pred_i. The output is the last
     level's prediction (DM: abar_0 = 1 makes the last step return it; OT-CFM: the step to t = 1 is not taken).
     The noise is the sampler's own draws, `window_noise`: n per window, J from its first 3 channels, R the last 6."""
     from point2pose import embeddings, window_noise
-    model = Point2Pose(Point2PoseConfig(generative=generative, cfm_sampler=cfm_sampler, **SMALL)).eval()
+    model = Point2Pose(Point2PoseConfig(generative=generative, **SMALL)).eval()
     cfg, steps, B = model.cfg, 5, 2
     P, H, _ = batch(B, 4, 64)
     got = model.sample(P, H, generator=torch.Generator().manual_seed(1), steps=steps)
-    n = steps + 1 if generative == "dm" else 1 if cfm_sampler == "euler" else 2 * steps - 1
+    n = steps + 1 if generative == "dm" else 2 * steps - 1
     noise = window_noise(B, n, cfg.J, torch.Generator().manual_seed(1), "cpu")   # (n, B, J, 9)
     if generative == "dm":                                              # i = I, ..., 0 (a DDIM subsequence)
         levels = torch.linspace(cfg.I, 0, steps + 1).round().long().tolist()
@@ -449,9 +449,7 @@ def test_sample_is_the_j_chain_to_its_end_then_the_r_chain_on_its_j_preds(genera
             sigma = cfg.eta * math.sqrt((1 - a_prev) * (a_prev - a) / (a_prev * (1 - a)))
             eps = noise[k + 1][..., channels]
             return math.sqrt(a_prev) * pred + math.sqrt(max(0.0, 1 - a_prev - sigma ** 2)) * eps_i + sigma * eps
-        t, t_next = i / cfg.I, i_next / cfg.I
-        if cfm_sampler == "euler":
-            return x + (t_next - t) / (1 - t) * (pred - x)
+        t_next = i_next / cfg.I
         eps, z0 = noise[2 * k + 1][..., channels], noise[2 * k + 2][..., channels]
         return t_next * pred + (1 - t_next) * z0 + cfg.sigma * eps      # Perturb_OT-CFM(X_pred_i, i + 1)
 
@@ -719,25 +717,13 @@ def sample_with_windows_4_to_7_replaced(model, seed=0):
     return [model.sample(p, h, generator=torch.Generator().manual_seed(seed), steps=4) for p, h in ((P, H), (P2, H2))]
 
 
-@pytest.mark.parametrize("generative,cfm_sampler", [("dm", "literal"), ("cfm", "literal"), ("cfm", "euler")])
-def test_a_windows_prediction_does_not_depend_on_the_other_windows_in_its_batch(generative, cfm_sampler):
+@pytest.mark.parametrize("generative", ["dm", "cfm"])
+def test_a_windows_prediction_does_not_depend_on_the_other_windows_in_its_batch(generative):
     torch.manual_seed(0)
-    model = Point2Pose(Point2PoseConfig(generative=generative, cfm_sampler=cfm_sampler, **SMALL)).eval()
+    model = Point2Pose(Point2PoseConfig(generative=generative, **SMALL)).eval()
     a, b = sample_with_windows_4_to_7_replaced(model)
     assert not torch.equal(a[4:], b[4:])
     assert torch.equal(a[:4], b[:4])
-
-
-def test_batch_ot_sampler_couples_the_windows_of_a_batch():
-    """literal_batch_ot pairs each step's Z_0 with the batch's predictions: windows 0-3 sampled with windows 4-7
-    differ from windows 0-3 sampled alone, the same noise drawn for them (with "literal" they are equal)."""
-    torch.manual_seed(0)
-    model = Point2Pose(Point2PoseConfig(**SMALL)).eval()
-    P, H, _ = batch(8, 4, 64)
-    for sampler, coupled in (("literal", False), ("literal_batch_ot", True)):
-        model.cfg.cfm_sampler = sampler
-        a, b = (model.sample(P[:B], H[:B], generator=torch.Generator().manual_seed(0), steps=4) for B in (8, 4))
-        assert torch.equal(a[:4], b) != coupled
 
 
 def test_a_windows_noise_does_not_depend_on_the_batch_size():
@@ -2749,13 +2735,12 @@ def test_a_last_pt_with_a_malformed_run_state_is_one_line(stopped_run, data_root
     (["--model", "movin", "--generative", "dm"], "--generative: Point2Pose only (--model point2pose); this run (MOVIN) "
                                                  "does not read it"),
     (["--model", "movin", "--I", "8", "--joint-denoiser"], "--I, --joint-denoiser: Point2Pose only"),
-    (["--model", "movin", "--history-self-p", "0.5", "--heading-frame"], "--heading-frame, --history-self-p: Point2Pose"),
+    (["--model", "movin", "--history-self-p", "0.5", "--heading-frame"], "--heading-frame: Point2Pose only"),
     (["--model", "movin", "--d-denoiser", "64", "--k1", "32"], "--k1, --d-denoiser: Point2Pose only"),
     (["--z-dim", "8"], "--z-dim: MOVIN only (--model movin); this run (Point2Pose_cfm) does not read it"),
     (["--beta", "0.1", "--experts", "2"], "--beta, --experts: MOVIN only"),
     (["--generative", "dm", "--sigma", "0.5"], "--sigma: OT-CFM only (--generative cfm); this run (Point2Pose_dm) "
                                               "does not read it"),
-    (["--generative", "dm", "--cfm-sampler", "euler"], "--cfm-sampler: OT-CFM only"),
     (["--schedule", "linear", "--eta", "0.5"], "--schedule, --eta: DM only (--generative dm); this run (Point2Pose_cfm)"),
 ])
 def test_flags_that_do_not_apply_to_the_run_are_refused_with_the_reason(tmp_path, capsys, flags, message):

@@ -84,11 +84,12 @@ PRESETS = {
 }
 
 # MOVIN's presets replace PRESETS when model == "movin" (train.py --model movin): the paper trains it at lr 1e-4
-# with no schedule (sec:supp_exp_detail: 60 epochs on MVPose3D, whose budgets "paper" takes); "cpu" gives it the epochs that
-# cost about the wall time of Point2Pose's cpu preset, none of the Point2Pose additions (it has no such parts).
+# with no schedule (sec:supp_exp_detail: 60 epochs on MVPose3D, whose budgets "paper" takes); "cpu" gives it 12
+# epochs and the cpu preset's history recipe, the part of that preset that applies to a model reading X_(t-1) (it
+# has no heading frame, rotation residual or levels).
 MOVIN_PRESETS = {
     "paper": dict(model="movin", epochs=60),
-    "cpu": dict(model="movin", epochs=12),
+    "cpu": dict(model="movin", epochs=12, **{k: v for k, v in PRESETS["cpu"].items() if k.startswith("history_")}),
 }
 
 
@@ -98,11 +99,12 @@ MOVIN_PRESETS = {
 # own three; Point2Pose reads every field but those three, and each generative process its own sampler's fields.
 MOVIN_ONLY = {"z_dim", "beta", "experts"}
 MOVIN_READS = MOVIN_ONLY | {"model", "T", "N", "J", "parents", "G", "sa_radius", "sa_nsample", "d_model", "n_head",
-                            "lr", "weight_decay", "batch_size", "epochs"}
+                            "lr", "weight_decay", "batch_size", "epochs", "history_noise_p", "history_jitter",
+                            "history_turn_p", "history_self_p"}
 ONLY_FOR = {  # kind of run: (the fields only it reads, the flag that makes a run of that kind)
     "Point2Pose": ({f.name for f in dataclasses.fields(Point2PoseConfig)} - MOVIN_READS, "--model point2pose"),
     "MOVIN": (MOVIN_ONLY, "--model movin"),
-    "OT-CFM": ({"sigma", "cfm_sampler"}, "--generative cfm"),
+    "OT-CFM": ({"sigma"}, "--generative cfm"),
     "DM": ({"schedule", "eta"}, "--generative dm"),
 }
 
@@ -143,28 +145,26 @@ def own_error_history(model, points, history, target, generator=None):
     sample works in the world frame (it turns into the heading frame and back), so the error is the world
     frame's. model: the unwrapped module (not the DDP wrapper); sample leaves its train mode as it is. The draws
     are the whole batch's and every process samples every chosen window, so under torchrun the processes draw
-    alike and give the one-process histories. MOVIN, regression and ablation (e) models, and p = 0, draw nothing
-    and return history itself."""
-    cfg = model.cfg
+    alike and give the one-process histories. MOVIN samples in one pass (z ~ p(z | c)); regression and ablation
+    (e) models, and p = 0, draw nothing and return history itself."""
+    cfg, movin = model.cfg, model.cfg.model == "movin"
     p = cfg.history_self_p
-    if p == 0 or cfg.model == "movin" or cfg.no_pose_point or cfg.regression:
+    if p == 0 or (not movin and (cfg.no_pose_point or cfg.regression)):
         return history
     B, dev = history.shape[0], history.device
     u = 2 * torch.rand(B, generator=generator, device=dev)
     sel = torch.rand(B, generator=generator, device=dev) < p
     if not sel.any():
         return history
-    x_pred = model.sample(points[sel], history[sel], generator=generator, steps=min(4, cfg.I))   # (b, J, 9)
+    x_pred = model.sample(points[sel], history[sel], generator=generator, steps=None if movin else min(4, cfg.I))
     history = history.clone()
     history[sel] += u[sel].view(-1, 1, 1, 1) * (x_pred - target[sel])[:, None]
     return history
 
 
 def training_history(model, points, history, target, generator):
-    """The history a training step feeds Point2Pose.loss: `augment_history`, then `own_error_history`, on the
-    whole batch (Point2Pose models only: MOVIN's history is the ground truth, as before)."""
-    if model.cfg.model != "point2pose":
-        return history
+    """The history a training step feeds the loss: `augment_history`, then `own_error_history`, on the whole batch
+    (MOVIN's too: it reads X_(t-1))."""
     history = augment_history(model.cfg, history, generator)
     return own_error_history(model, points, history, target, generator)
 
