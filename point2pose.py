@@ -9,10 +9,12 @@ Time conventions (fixed once, as the paper writes them):
   OT-CFM i = 0 is noise, i = I is the pose (t = i / I).
 """
 import dataclasses
+import io
 import math
 import numbers
 import os
 import pickle
+import zipfile
 from dataclasses import dataclass, field, fields
 
 import numpy as np
@@ -518,6 +520,14 @@ def pose_errors(pred, gt):
 # ----------------------------------------------------------------------------------------------------
 # The model
 
+def finite(x, what, points):
+    """x, or a ValueError for a non-finite loss or prediction of finite inputs: their scale is the usual cause."""
+    if not torch.isfinite(x).all():
+        raise ValueError(f"non-finite {what}: the input points reach {torch.as_tensor(points).abs().max():.3g} m; "
+                         "the model expects metres, clouds centred per frame of about 1 m")
+    return x
+
+
 class Point2Pose(nn.Module):
     """Point2Pose (sec:method): encode(P, X) -> F_px, denoise(X_noisy, F_px, i) -> X_pred, perturb, loss, sample."""
 
@@ -593,19 +603,22 @@ class Point2Pose(nn.Module):
     def loss(self, points, history, target, generator=None, rows=None, check_finite=True):
         """alg:algorithm_train: F_px, then i ~ Uniform, X_i = Perturb(X_gt, i), X_pred_i = denoise, eq:loss_fn.
         The paper draws i uniformly from [0, I] (train_i_closed); otherwise the sampler's levels: DM {1..I}, OT-CFM
-        {0..I-1}. rows (a slice): the rows whose loss is computed, with the whole batch's draws and OT plan (DDP)."""
+        {0..I-1}. rows (a slice): the rows whose loss is computed, with the whole batch's draws and OT plan (DDP).
+        check_finite: the inputs scanned for NaN / inf and a non-finite loss refused (ValueError)."""
         cfg, rows = self.cfg, (slice(None) if rows is None else rows)
         points, history, target = self.check_inputs(points, history, target, check_finite)
         B = len(target)
         turn = cfg.heading_jitter * torch.randn(B, generator=generator, device=target.device)   # the frame's error
-        points, history, Rz = to_heading_frame(cfg, points, history, turn)
+        P, history, Rz = to_heading_frame(cfg, points, history, turn)
         target = target if Rz is None else rotate_pose(target, Rz)
-        f_px = self.encode(points[rows], history[rows])                  # (b, J, k_px)
+        f_px = self.encode(P[rows], history[rows])                       # (b, J, k_px)
         if cfg.regression:
-            return pose_loss(self.denoise(torch.zeros_like(target[rows]), f_px, 0), target[rows])
-        lo, hi = (0, cfg.I + 1) if cfg.train_i_closed else ((1, cfg.I + 1) if cfg.generative == "dm" else (0, cfg.I))
-        i = torch.randint(lo, hi, (B,), generator=generator, device=target.device)
-        return pose_loss(self.denoise(self.perturb(target, i, generator)[rows], f_px, i[rows]), target[rows])
+            loss = pose_loss(self.denoise(torch.zeros_like(target[rows]), f_px, 0), target[rows])
+        else:
+            lo, hi = (0, cfg.I + 1) if cfg.train_i_closed else ((1, cfg.I + 1) if cfg.generative == "dm" else (0, cfg.I))
+            i = torch.randint(lo, hi, (B,), generator=generator, device=target.device)
+            loss = pose_loss(self.denoise(self.perturb(target, i, generator)[rows], f_px, i[rows]), target[rows])
+        return finite(loss, "loss", points) if check_finite else loss
 
     forward = loss  # DistributedDataParallel runs a module's forward: under torchrun train.py calls the loss so
 
@@ -640,9 +653,7 @@ class Point2Pose(nn.Module):
                 r_keys = [[k_b[k] for k_b in r_keys] for k in range(steps)]   # [J_pred_k; F_px]'s for level k
                 r_preds = self.denoising_chain(self.denoiser_R, r_keys, noise[..., 3:], levels, method)
                 x = torch.cat([j_preds[-1], r_preds[-1]], -1)
-        if not torch.isfinite(x).all():
-            raise ValueError(f"non-finite prediction: the input points reach {inputs.abs().max().item():.3g} m; "
-                             "the model expects metres, clouds centred per frame of about 1 m")
+        x = finite(x, "prediction", inputs)
         return x if Rz is None else rotate_pose(x, Rz.transpose(1, 2))
 
     def denoising_chain(self, denoiser, keys, noise, levels, method):
@@ -782,7 +793,7 @@ class Movin(nn.Module):
     def loss(self, points, history, target, generator=None, rows=None, check_finite=True):
         """L = reconstruction + beta KL (the negative ELBO with a weighted KL). Returns a scalar."""
         rec, kl = self.terms(points, history, target, generator, rows, check_finite)
-        return rec + self.cfg.beta * kl
+        return finite(rec + self.cfg.beta * kl, "loss", points) if check_finite else rec + self.cfg.beta * kl
 
     forward = loss
 
@@ -798,11 +809,7 @@ class Movin(nn.Module):
         c = self.encode(points, history)
         mu_p, logvar_p = self.gaussian(self.prior, c)
         eps = torch.stack([torch.randn(self.cfg.z_dim, generator=generator, device=c.device) for _ in range(len(c))])
-        x = self.generate(mu_p + (0.5 * logvar_p).exp() * eps, c)
-        if not torch.isfinite(x).all():
-            raise ValueError(f"non-finite prediction: the input points reach {points.abs().max().item():.3g} m; "
-                             "the model expects metres, clouds centred per frame of about 1 m")
-        return x
+        return finite(self.generate(mu_p + (0.5 * logvar_p).exp() * eps, c), "prediction", points)
 
 
 def build_model(cfg):
@@ -840,20 +847,22 @@ def config_from_dict(d):
 
 
 def save_checkpoint(path, ckpt):
-    """torch.save to path.tmp, then os.replace: a crash never leaves a torn checkpoint. A failed write (a full
-    disk) removes the temporary file, keeps the previous checkpoint and raises CheckpointError."""
-    tmp = path + ".tmp"
+    """torch.save to memory, then path.tmp by plain file I/O (its errors are the system's, not the zip writer's), renamed:
+    a crash never leaves a torn checkpoint. A failed write (a full disk) keeps path as it was: CheckpointError."""
+    tmp, buffer = path + ".tmp", io.BytesIO()
     try:
+        torch.save(ckpt, buffer)
         os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-        torch.save(ckpt, tmp)
+        with open(tmp, "wb") as f:
+            f.write(buffer.getbuffer())
         os.replace(tmp, path)
-    except (OSError, RuntimeError, KeyboardInterrupt) as e:  # torch's zip writer reports a full disk as RuntimeError
+    except (OSError, KeyboardInterrupt) as e:
         if os.path.exists(tmp):
             os.remove(tmp)
         if isinstance(e, KeyboardInterrupt):
             raise
-        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
-        raise CheckpointError(f"could not write {path} ({first}); the previous checkpoints are kept") from None
+        kept = f"{os.path.basename(path)} is kept as it was" if os.path.exists(path) else "nothing was written"
+        raise CheckpointError(f"could not write {path} ({e.strerror or e}); {kept}") from None
 
 
 def load_checkpoint(path, device="cpu"):
@@ -861,13 +870,16 @@ def load_checkpoint(path, device="cpu"):
     CheckpointError (one line) for a missing, truncated, foreign or mismatched file; weights_only: nothing runs."""
     if not os.path.isfile(path):
         raise CheckpointError(f"checkpoint not found: {path}")
+    if not zipfile.is_zipfile(path):  # torch.save writes a zip archive; a text, empty or truncated file is not one
+        raise CheckpointError(f"{path}: not a checkpoint (no torch.save zip archive: empty, truncated, another file)")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # a crafted pickle, a truncated zip, a text file, an empty file...
+    except pickle.UnpicklingError:  # a crafted pickle; torch's text would advise weights_only=False: not here
+        raise CheckpointError(f"{path}: refused to unpickle: it holds objects other than tensors and plain "
+                              "containers; nothing was run") from None
+    except Exception as e:  # a damaged archive
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        why = ("refused to unpickle (not plain tensors and containers, nothing was run)"
-               if isinstance(e, pickle.UnpicklingError) else "not a readable torch checkpoint (truncated or corrupt?)")
-        raise CheckpointError(f"{path}: {why}: {first}")
+        raise CheckpointError(f"{path}: not a readable torch checkpoint (corrupt?): {first}") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not a Point2Pose checkpoint (no 'format': '{FORMAT}' entry)")
     if not isinstance(ckpt.get("config"), dict) or not isinstance(ckpt.get("model"), dict) or "step" not in ckpt:
@@ -919,8 +931,8 @@ class Point2PoseTracker:
                   f"steps must be an integer in [1, I={cfg.I}], got {steps!r}":
                       not self.movin and steps is not None and not _int_in(steps, 1, cfg.I),
                   f"frames must be an integer in [2, T={cfg.T}], got {self.T!r}": not _int_in(self.T, 2, cfg.T),
-                  f"n_points must be an integer >= max(G, M) = {max(cfg.G, cfg.M)}, got {self.N!r}":
-                      not _int_in(self.N, max(cfg.G, cfg.M)),
+                  f"n_points must be an integer in [max(G, M), N] = [{max(cfg.G, cfg.M)}, {cfg.N}] (more would pad "
+                  f"every cloud with copies), got {self.N!r}": not _int_in(self.N, max(cfg.G, cfg.M), cfg.N),
                   f"batch must be an integer >= 1, got {batch!r}": not _int_in(batch, 1)}
         for message in (m for m, bad in checks.items() if bad):
             raise ValueError(message)
@@ -946,8 +958,9 @@ class Point2PoseTracker:
         """Raw clouds (a list of (n, 3)) -> the model's N points each, centred (b, N, 3), and the centres (b, 3)."""
         p, out = next(self.model.parameters()), []
         for c in clouds:
+            c = torch.from_numpy(c) if isinstance(c, np.ndarray) else c   # a depth-camera driver's array
             if not torch.is_tensor(c) or not c.is_floating_point() or c.dim() != 2 or c.shape[1] != 3 or len(c) < 1:
-                raise ValueError(f"each cloud must be a floating-point (n, 3) tensor with n >= 1, got "
+                raise ValueError(f"each cloud must be a floating-point (n, 3) tensor or array with n >= 1, got "
                                  f"{tuple(getattr(c, 'shape', ()))} {getattr(c, 'dtype', type(c).__name__)}")
             if not torch.isfinite(c).all():
                 raise ValueError("points contains NaN or inf values")
@@ -962,10 +975,12 @@ class Point2PoseTracker:
 
     @torch.inference_mode()
     def step(self, points, streams=None):
-        """One frame: points (n, 3) -> (pose (J, 9), centre (3,)); or B clouds (a list or (B, n, 3)), or as many as
-        `streams` lists, -> ((b, J, 9), (b, 3)): root-relative poses in the world's orientation, the clouds' shifts."""
+        """One frame: points (n, 3), a tensor or numpy array, -> (pose (J, 9), centre (3,)); or B clouds (a list or
+        (B, n, 3)), or as many as `streams` lists, -> ((b, J, 9), (b, 3)): root-relative poses, the clouds' shifts."""
         m, T = self.model, self.T
-        single = torch.is_tensor(points) and points.dim() == 2
+        if hasattr(points, "shape") and (len(points.shape) not in (2, 3) or points.shape[-1] != 3):   # tensor, array
+            raise ValueError(f"points must be one cloud (n, 3) or B clouds (B, n, 3), got shape {tuple(points.shape)}")
+        single = hasattr(points, "shape") and len(points.shape) == 2
         clouds = [points] if single else list(points)
         idx = torch.arange(self.B) if streams is None else torch.as_tensor(streams, dtype=torch.long).flatten()
         if not len(idx) or len(clouds) != len(idx) or len(idx.unique()) != len(idx) or not 0 <= idx.min() <= idx.max() < self.B:

@@ -359,7 +359,11 @@ class Evaluator:
         self.steps = None if cfg.model == "movin" else args.steps   # MOVIN samples in one pass
 
     def dataset(self, N, split="test"):
-        return test_set(self.args, self.run, self.cfg.T, N, split)
+        ds, cfg = test_set(self.args, self.run, self.cfg.T, N, split), self.cfg
+        if (ds.J, tuple(ds.parents)) != (cfg.J, tuple(cfg.parents)):
+            die(f"{self.path}: another skeleton: the checkpoint's has J={cfg.J} joints, the data's J={ds.J} "
+                f"(parents {list(ds.parents)}); evaluate it on data of its own skeleton")
+        return ds
 
     def __call__(self, history="gt", init="gt", T1=None, N=None, noise=0.0, split="test", tag=None):
         """(summary, res, seqs) of one protocol; T1 and N default to the checkpoint's T and N; tag starts the

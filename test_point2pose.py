@@ -1809,7 +1809,11 @@ def test_bad_checkpoints(trained, tmp_path, capsys, data_root):
 
     raw = (trained / "best.pt").read_bytes()
     (tmp_path / "trunc.pt").write_bytes(raw[:len(raw) // 2])
-    assert "truncated or corrupt" in refused(tmp_path / "trunc.pt", capsys, data_root)
+    (tmp_path / "notes.txt").write_text("my notes\n")
+    (tmp_path / "empty.pt").write_bytes(b"")
+    for name in ("trunc.pt", "notes.txt", "empty.pt"):
+        err = refused(tmp_path / name, capsys, data_root)
+        assert "not a checkpoint" in err and "weights_only" not in err, err
 
     torch.save({"state_dict": good["model"]}, tmp_path / "foreign.pt")
     assert "not a Point2Pose checkpoint" in refused(tmp_path / "foreign.pt", capsys, data_root)
@@ -1825,9 +1829,8 @@ def test_bad_checkpoints(trained, tmp_path, capsys, data_root):
     torch.save({"format": point2pose.FORMAT, "config": Evil(marker)}, tmp_path / "evil.pt")
     with open(tmp_path / "evil.pkl", "wb") as f:
         pickle.dump(Evil(marker), f)
-    for name in ("evil.pt", "evil.pkl"):
-        err = refused(tmp_path / name, capsys, data_root)
-        assert "refused" in err or "not a readable" in err
+    assert "refused to unpickle" in refused(tmp_path / "evil.pt", capsys, data_root)
+    assert "not a checkpoint" in refused(tmp_path / "evil.pkl", capsys, data_root)
     assert not marker.exists()
 
 
@@ -1903,6 +1906,17 @@ def test_model_api_refuses_bad_input_with_one_line(bad, message):
     with pytest.raises(ValueError) as e:
         model.sample(**kw)
     assert message in str(e.value) and "\n" not in str(e.value)
+
+
+@pytest.mark.filterwarnings("ignore:overflow encountered")
+@pytest.mark.parametrize("kind", ["point2pose", "movin"])
+def test_the_loss_refuses_a_non_finite_result_as_sample_does(kind):
+    cfg = Point2PoseConfig(**(MOVIN_SMALL if kind == "movin" else SMALL))
+    model = point2pose.build_model(cfg)
+    P, H, X = batch(2, 4, 64)
+    with pytest.raises(ValueError, match=r"^non-finite loss: the input points reach 1\.\d+e\+30 m; the model expects metres"):
+        model.loss(P * 1e30, H, X)
+    assert torch.isfinite(model.loss(P, H, X))
 
 
 def test_float64_and_float16_inputs_are_cast_to_the_models_dtype():
@@ -2046,6 +2060,13 @@ def test_train_refuses_an_out_it_cannot_or_should_not_write(trained, tmp_path, s
     one_line(err, message)
 
 
+@pytest.mark.parametrize("flags, message", [(["--T", "13"], "fewer than T = 13"), (["--dataset", "foo"], "--dataset")])
+def test_a_refused_run_leaves_no_folder_it_created(tmp_path, data_root, capsys, flags, message):
+    code, err = run_main(train, capsys, *train_args(tmp_path / "new" / "out", data_root, *flags))
+    assert code in (1, 2) and not (tmp_path / "new").exists()
+    one_line(err, message)
+
+
 def test_overwrite_replaces_the_run(tmp_path, data_root):
     train.main(train_args(tmp_path, data_root, "--epochs", "2"))
     train.main(train_args(tmp_path, data_root, "--epochs", "1", "--overwrite"))
@@ -2053,22 +2074,64 @@ def test_overwrite_replaces_the_run(tmp_path, data_root):
     assert torch.load(tmp_path / "best.pt", weights_only=True)["step"] == 2
 
 
-def test_a_full_disk_is_one_line_and_keeps_the_previous_checkpoints(tmp_path, data_root, monkeypatch):
-    real_save, calls = torch.save, []
+@pytest.mark.parametrize("fail_from, kept", [(1, "nothing was written"), (3, "last.pt is kept as it was")])
+def test_a_full_disk_is_one_line_in_our_words_and_true_about_what_is_kept(tmp_path, data_root, monkeypatch, fail_from,
+                                                                          kept):
+    real_open, calls = open, []
 
-    def save(obj, f, *a, **k):
-        calls.append(f)
-        if len(calls) <= 2:                                        # step 2: last.pt and best.pt
-            return real_save(obj, f, *a, **k)
-        open(f, "wb").write(b"partial")
-        raise OSError(28, "No space left on device")
+    def full(path, mode="r", *a, **k):  # a checkpoint's temporary file meets a full disk after part of it
+        if str(path).endswith(".pt.tmp"):
+            calls.append(path)
+            if len(calls) >= fail_from:  # calls 1, 2: step 2's last.pt and best.pt
+                with real_open(path, mode) as f:
+                    f.write(b"partial")
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real_open(path, mode, *a, **k)
 
-    monkeypatch.setattr(torch, "save", save)
+    monkeypatch.setattr(point2pose, "open", full, raising=False)
     with pytest.raises(SystemExit) as e:
         train.main(train_args(tmp_path, data_root, "--epochs", "2"))
-    assert "could not write" in e.value.code and "No space left on device" in e.value.code
-    assert "\n" not in e.value.code and not list(tmp_path.glob("*.tmp"))
-    assert torch.load(tmp_path / "last.pt", weights_only=True)["step"] == 2
+    assert e.value.code == f"error: could not write {tmp_path / 'last.pt'} (No space left on device); {kept}"
+    assert not list(tmp_path.glob("*.tmp"))
+    if fail_from == 3:
+        assert torch.load(tmp_path / "last.pt", weights_only=True)["step"] == 2
+
+
+def test_a_full_disk_while_a_log_record_is_written_leaves_only_whole_records(tmp_path, data_root, monkeypatch):
+    real_open = open
+
+    class Full:  # log.jsonl's file: the 3rd record gets half written, then the disk is full
+        def __init__(self, f):
+            self.f, self.n = f, 0
+
+        def write(self, b):
+            self.n += 1
+            if self.n == 3:
+                self.f.write(b[:len(b) // 2])
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+            return self.f.write(b)
+
+        def __getattr__(self, name):
+            return getattr(self.f, name)
+
+    monkeypatch.setattr(train, "open", lambda p, mode="r", *a, **k: (Full if mode == "ab" else lambda f: f)(
+        real_open(p, mode, *a, **k)), raising=False)
+    with pytest.raises(SystemExit) as e:
+        train.main(train_args(tmp_path, data_root, "--epochs", "2"))
+    assert e.value.code.startswith(f"error: could not write {tmp_path / 'log.jsonl'} (No space left on device); its "
+                                   "earlier records are whole")
+    text = (tmp_path / "log.jsonl").read_text()
+    assert text.endswith("\n") and len([json.loads(ln) for ln in text.splitlines()]) == 2
+
+
+def test_overwrite_keeps_the_old_run_until_the_new_one_writes_its_first_checkpoint(tmp_path, data_root, monkeypatch):
+    train.main(train_args(tmp_path, data_root, "--epochs", "2"))
+    before = _files(tmp_path)
+    real_loss = point2pose.Point2Pose.loss
+    monkeypatch.setattr(point2pose.Point2Pose, "loss", lambda self, *a, **k: real_loss(self, *a, **k) * float("nan"))
+    with pytest.raises(SystemExit) as e:
+        train.main(train_args(tmp_path, data_root, "--epochs", "1", "--overwrite"))
+    assert "non-finite loss" in e.value.code and _files(tmp_path) == before   # best.pt, last.pt, log.jsonl as they were
 
 
 def test_resume_drops_a_torn_last_log_line(tmp_path, data_root, capsys):
@@ -2521,6 +2584,15 @@ def test_a_baseline_must_be_another_model_on_the_same_skeleton_and_data(tmp_path
         one_line(err, message)
 
 
+def test_a_checkpoint_on_data_of_another_skeleton_is_one_line_naming_both(tmp_path, capsys):
+    itop = (-1, 0, 1, 1, 1, 3, 4, 5, 6, 0, 0, 9, 10, 11, 12)
+    np.savez(tmp_path / "itop.npz", **_npz_arrays(J=15, parents=itop))
+    ours = _small_ckpt(tmp_path / "ours.pt")
+    code, err = run_main(sample, capsys, "--ckpt", ours, "--dataset", f"npz:{tmp_path / 'itop.npz'}")
+    assert code == 2
+    one_line(err, "another skeleton: the checkpoint's has J=24 joints, the data's J=15")
+
+
 def test_a_run_that_is_no_row_of_its_table_is_one_line_naming_it_and_the_field(tmp_path, capsys):
     np.savez(tmp_path / "test.npz", **_npz_arrays())
     ours = _small_ckpt(tmp_path / "ours.pt", {"dataset": f"npz:{tmp_path / 'test.npz'}"})
@@ -2786,11 +2858,12 @@ def _torchrun_exit_codes(out):
 @pytest.mark.parametrize("case, code, message", [
     ("run in --out", 1, "already holds a run"),                                 # before the process group
     ("batch", 2, "--batch-size 1000 is larger than the training set"),          # every process, after the data
+    ("split", 2, "--batch-size 33 is the global batch; it must be divisible by the 2 processes"),   # before the group
     ("npz", 1, "'rotations'[0, 0] is not a rotation"),                          # rank 0 reads first, the others wait
 ])
 def test_torchrun_failures_are_one_line_from_rank_0_and_one_exit_code(trained, data_root, tmp_path, case, code, message):
     out = trained if case == "run in --out" else tmp_path / "out"
-    args = {"run in --out": [], "batch": ["--batch-size", "1000"]}.get(case)
+    args = {"run in --out": [], "batch": ["--batch-size", "1000"], "split": ["--batch-size", "33"]}.get(case)
     if args is None:
         np.savez(tmp_path / "bad.npz", **_broken_npz(_npz_arrays(), "rotations", np.full((11, 24, 3, 3), 5.0)))
         np.savez(tmp_path / "val.npz", **_npz_arrays())
@@ -2801,7 +2874,7 @@ def test_torchrun_failures_are_one_line_from_rank_0_and_one_exit_code(trained, d
     assert rc != 0 and len(errors) == 1 and message in errors[0], log_
     assert _torchrun_exit_codes(log_) == [code, code], log_                     # no SIGTERM (-15) from torchrun
     assert 'train.py", line' not in log_ and "[rank" not in log_, log_          # no process's own traceback
-    assert _files(trained) == before and (case == "run in --out" or not _files(out))
+    assert _files(trained) == before and (case == "run in --out" or not out.exists())
 
 
 def test_a_read_only_or_full_out_or_data_root_is_one_line_before_the_data_loads(tmp_path, capsys, monkeypatch,
@@ -2911,7 +2984,9 @@ def test_a_real_ctrl_c_twice_ends_train_py_with_one_line_and_no_traceback(tmp_pa
 def test_the_tracker_refuses_what_it_cannot_do_right_in_one_line():
     model = Point2Pose(Point2PoseConfig(**{**SMALL, "N": 64, "I": 2})).eval()
     for kw, message in ((dict(frames=0), r"frames must be an integer in \[2, T=4\], got 0"),
-                        (dict(n_points=0), r"n_points must be an integer >= max\(G, M\) = 16, got 0"),
+                        (dict(n_points=0), r"n_points must be an integer in \[max\(G, M\), N\] = \[16, 64\] \(more "
+                                           r"would pad every cloud with copies\), got 0"),
+                        (dict(n_points=640), r"n_points must be an integer in \[max\(G, M\), N\] .* got 640"),
                         (dict(method="dm"), r"method must be the model's own, 'cfm', got 'dm'"),
                         (dict(steps=3), r"steps must be an integer in \[1, I=2\], got 3"),
                         (dict(batch=0), r"batch must be an integer >= 1, got 0")):
@@ -2928,4 +3003,17 @@ def test_the_tracker_refuses_what_it_cannot_do_right_in_one_line():
             tracker.step(cloud)
     with pytest.raises(ValueError, match=r"^got 0 clouds for streams \[\] of a tracker of batch 1$"):
         tracker.step([], streams=[])
+    with pytest.raises(ValueError, match=r"^points must be one cloud \(n, 3\) or B clouds \(B, n, 3\), got shape "
+                                         r"\(300, 3, 1\)$"):
+        tracker.step(body[..., None])
     assert tracker.step(body)[0].shape == (24, 9)                          # the refusals changed nothing
+
+
+def test_the_tracker_takes_a_numpy_cloud_as_the_tensor_it_holds():
+    model = Point2Pose(Point2PoseConfig(**{**SMALL, "N": 64, "I": 2})).eval()
+    body = torch.randn(6, 300, 3, generator=torch.Generator().manual_seed(1)) * 0.3 + 2
+    poses = []
+    for form in (lambda c: c, lambda c: c.double().numpy(), lambda c: [c.numpy()]):
+        tracker = point2pose.Point2PoseTracker(model, generator=torch.Generator().manual_seed(0))
+        poses.append(torch.stack([tracker.step(form(c))[0].reshape(24, 9) for c in body]))
+    assert torch.allclose(poses[0], poses[1], atol=1e-5) and torch.equal(poses[0], poses[2])

@@ -549,26 +549,32 @@ def bench_report(B, dt, flops, peak, peak_size, steps, mem):
 # the run's directory: checked before the data loads, never replaced by accident
 
 def check_out(out, resume, overwrite):
-    """--out must be a writable directory, and one that holds a run (RUN_FILES) needs --resume or --overwrite."""
+    """--out must be a writable directory, and one that holds a run (RUN_FILES) needs --resume or --overwrite. A new
+    --out is made when the run first writes (`open_log`), so a refused run leaves none: its nearest existing folder is
+    probed instead, and returned (the disk to measure)."""
     if os.path.exists(out) and not os.path.isdir(out):
         raise SystemExit(f"error: --out {out} is a file, not a directory")
     held = [n for n in RUN_FILES if os.path.exists(os.path.join(out, n))]
     if held and not (resume or overwrite):
         raise SystemExit(f"error: --out {out} already holds a run ({', '.join(held)}); "
                          "continue it with --resume or replace it with --overwrite")
+    where = out
+    while not os.path.exists(where):
+        where = os.path.dirname(os.path.abspath(where))
     try:
-        data.probe_dir(out)
+        data.probe_dir(where)
     except OSError as e:
         raise SystemExit(f"error: --out {out} is not a writable directory ({e.strerror or e})")
+    return where
 
 
-def check_space(out, cfg, model):
+def check_space(out, where, cfg, model):
     """Refuse, before the data loads, an --out whose disk cannot hold the run's checkpoints: a new run writes last.pt
     and best.pt, each through a temporary copy (a resume replaces them: one copy at a time), each about the weights
     and AdamW's two moments: 3 times the weights' bytes. A disk that fills later fails at that write (`checkpoint`)."""
     weights = sum(t.numel() * t.element_size() for t in (model or build_model(cfg)).state_dict().values())
     need = (1 if os.path.exists(os.path.join(out, "last.pt")) else 3) * 3 * weights  # setup seeds its own model
-    free = shutil.disk_usage(out).free
+    free = shutil.disk_usage(where).free
     if free < need:
         raise SystemExit(f"error: --out {out} has {free / 1e6:.2f} MB free; the run's checkpoints need about "
                          f"{need / 1e6:.2f} MB (last.pt, best.pt and the temporary file of each write)")
@@ -602,7 +608,8 @@ def skeleton_from_data(cfg, datasets, fixed):
     default, unless `fixed` (--J / --parents given, or a resumed checkpoint's): then they must agree."""
     J, parents = datasets[0].J, datasets[0].parents
     if any((ds.J, ds.parents) != (J, parents) for ds in datasets):
-        raise SystemExit("error: the training and test data have different skeletons (J, parents)")
+        raise SystemExit(f"error: the training and validation data have different skeletons: J={J} and "
+                         f"J={datasets[1].J} joints (or other parents)")
     if (cfg.J, cfg.parents) == (J, parents):
         return cfg
     if fixed:
@@ -625,8 +632,8 @@ def init_distributed(device, batch_size):
     if world == 1:
         return 0, 1, device
     if batch_size % world:
-        raise SystemExit(f"error: --batch-size {batch_size} is the global batch; it must be divisible by the "
-                         f"{world} processes of torchrun")
+        refuse(f"--batch-size {batch_size} is the global batch; it must be divisible by the {world} processes of "
+               "torchrun")
     if device == "cuda":
         device = f"cuda:{int(os.environ['LOCAL_RANK'])}"
         torch.cuda.set_device(device)
@@ -817,28 +824,35 @@ def check_longer(s, ckpt):
 def open_log(s, resumed):
     """log.jsonl: one line per loss record / validation; on resume, what came after the checkpoint is dropped. The
     kept lines are written atomically, so a full disk keeps the old file; then the log is appended to. A new run
-    (--overwrite) removes the old run's checkpoints after that, so best.pt is never an older run's. Rank 0 only."""
+    in an old run's folder (--overwrite) writes log.jsonl.new and leaves the old run as it is until its own first
+    checkpoint (`checkpoint` then removes the old files, so best.pt is never an older run's). Rank 0 only."""
     old = read_log(s.log_path, s.step) if resumed else []
+    s.old_run = [] if resumed else [p for p in (s.last_path, s.best_path, s.log_path) if os.path.exists(p)]
+    s.log_path += ".new" if s.old_run else ""
     try:
+        os.makedirs(s.args.out, exist_ok=True)
         with data.atomic_output(s.log_path) as tmp, open(tmp, "w") as f:
             f.writelines(old)
-        s.log_file = open(s.log_path, "a")
+        s.log_file = open(s.log_path, "ab", buffering=0)
     except OSError as e:
         raise SystemExit(f"error: could not write {s.log_path} ({e.strerror or e}); the files in {s.args.out} are "
                          "as they were")
-    for path in (s.last_path, s.best_path) if not resumed else ():
-        if os.path.exists(path):
-            os.remove(path)
 
 
 def log(s, rec):
+    """One log.jsonl record, whole or not at all: a write that fails (a full disk) is cut back to the records before."""
     if s.log_file is None:
         return
+    line, end = (json.dumps(rec) + "\n").encode(), s.log_file.seek(0, os.SEEK_END)
     try:
-        s.log_file.write(json.dumps(rec) + "\n")
-        s.log_file.flush()
+        done = 0
+        while done < len(line):  # an unbuffered write may take part of the line
+            done += s.log_file.write(line[done:])
     except OSError as e:
-        raise SystemExit(f"error: could not write {s.log_path} ({e.strerror or e}); the checkpoints are kept")
+        with contextlib.suppress(OSError):
+            s.log_file.truncate(end)
+        kept = f"; {s.last_path} is kept" if os.path.exists(s.last_path) else ""
+        raise SystemExit(f"error: could not write {s.log_path} ({e.strerror or e}); its earlier records are whole{kept}")
 
 
 def say(s, line):
@@ -864,6 +878,12 @@ def checkpoint(s, path):
         raise SystemExit(f"error: {e}")
     if path == s.last_path:
         s.saved = s.step
+    if s.old_run:  # the new run's first checkpoint (--overwrite): the old run's other files go
+        final = s.log_path.removesuffix(".new")
+        for p in set(s.old_run) - {path, final}:
+            os.remove(p)
+        os.replace(s.log_path, final)
+        s.log_path, s.old_run = final, []
 
 
 def evaluate(s):
@@ -1077,7 +1097,7 @@ def run_training(parser, args):
     """cli after the flags: `start`, then --dry-run's or --bench's result or the training loop. A Ctrl-C anywhere
     is one line and exit code 130 (`interrupted_exit`)."""
     s = types.SimpleNamespace(args=args, rank=0, world=1, saved=None, step=None, start_step=None, progress=None,
-                              log_file=None, **{f"{n}_path": os.path.join(args.out, f"{n}.{e}")
+                              log_file=None, old_run=[], **{f"{n}_path": os.path.join(args.out, f"{n}.{e}")
                                                 for n, e in (("last", "pt"), ("best", "pt"), ("log", "jsonl"))})
     try:
         ready = start(s, parser)
@@ -1088,6 +1108,9 @@ def run_training(parser, args):
         if s.log_file is not None:
             with contextlib.suppress(OSError):  # a write that failed was reported already
                 s.log_file.close()
+        if s.old_run:  # failed before its first checkpoint: the old run stays as it was, without this run's log
+            with contextlib.suppress(OSError):
+                os.remove(s.log_path)
     if dist.is_initialized():  # after a failure the group stays up: `leave` agrees on the exit code through it
         dist.barrier()  # every process done with its collectives: destroying the group under a peer's aborts it
         dist.destroy_process_group()
@@ -1106,8 +1129,7 @@ def start(s, parser):
         return s.cfg
     if args.bench:
         return bench(s.cfg, device, args.bench_steps, args.peak_size, args.profile)
-    check_out(args.out, args.resume, args.overwrite)
-    check_space(args.out, s.cfg, model)
+    check_space(args.out, check_out(args.out, args.resume, args.overwrite), s.cfg, model)
     s.rank, s.world, s.device = init_distributed(device, s.cfg.batch_size)
     load_data(s, explicit, ckpt)
     setup(s, ckpt, model)
