@@ -523,6 +523,11 @@ def _novel_sensor_rows(cfg, args):
     return [(f"{_arrow(cfg, t)}, N={cfg.N}" + (f" -> N={n}" if n != cfg.N else ""), Protocol("ar", "gt", t, n)) for n in Ns]
 
 
+def _noise_rows(split):
+    """Live capture: rollouts from N(0, I) at the model's own T, on split."""
+    return lambda cfg, args: [("", Protocol("ar", "noise", cfg.T, cfg.N, 0.0, split))]
+
+
 def _ar_rows(paper_T1, with_N=False):
     """Own predictions at the paper's window paper_T1(cfg) (--infer-frames overrides it), at most T."""
     def rows(cfg, args):
@@ -545,6 +550,9 @@ TABLES = {
     "t": Table("tab:cmp_t ({name}, trained with window T, own predictions)", [("", _ar_rows(lambda cfg: 3))], False, False),
     "sparse": Table("tab:cmp_sparse ({name}, trained and tested with N points, own predictions, the paper's T1 per N)",
                     [("", _ar_rows(lambda cfg: SPARSE_T1.get(cfg.N, 3), with_N=True))], False, False),
+    "main": Table("both presets and MOVIN, each as its preset trains it", [(GT, _gt_rows), ("rollouts from noise",
+                  _noise_rows("test")), ("the long split's 10 s takes, rollouts from noise", _noise_rows("long"))],
+                  True, False),
     "additions": Table("the cpu preset's additions to the paper's model ({name})",
                        [(GT, _gt_rows), (AR, _ar_rows(lambda cfg: cfg.T))], False, False),
 }
@@ -555,7 +563,8 @@ ONE_CHECKPOINT = ("cmp_baselines", "cmp_baselines_ar", "cmp_lack_prior", "cmp_no
 PROCESS_FIELDS = ("generative", "schedule", "eta", "sigma")
 ROW_FIELDS = {"cmp_baselines": PROCESS_FIELDS, "cmp_baselines_ar": PROCESS_FIELDS, "t": ("T",), "sparse": ("N", "G", "M"),
               "ablation": SWITCHES + ("heading_frame",), "supp_ablation": SWITCHES + ("heading_frame",),
-              "additions": tuple(CPU_PRESET) + ("history_self_p",)}
+              "additions": tuple(CPU_PRESET) + ("history_self_p",),
+              "main": tuple(f.name for f in dataclasses.fields(Point2PoseConfig))}   # rows are whole recipes
 
 
 def load_runs(paths, args, device):
@@ -611,12 +620,13 @@ def _distance(cfg, preset):
 
 
 def reference(groups):
-    """The index of Ours: no ablation switched on (and not MOVIN), then the fewest fields that differ from the cpu
-    preset or from its run's preset ("paper": Point2PoseConfig()); the first such row on a tie."""
+    """The index of Ours: no ablation switched on (and not MOVIN), a run of the cpu preset before one of the paper's,
+    then the fewest fields that differ from the cpu preset or from its run's preset ("paper": Point2PoseConfig());
+    the first such row on a tie."""
     def key(k):
         cfg, preset = groups[k][0].cfg, groups[k][0].run.get("preset")
         presets = [CPU_PRESET] + ([{}] if preset == "paper" else [])
-        return (cfg.model == "movin", sum(bool(getattr(cfg, f)) for f in SWITCHES),
+        return (cfg.model == "movin", sum(bool(getattr(cfg, f)) for f in SWITCHES), preset == "paper",
                 min(_distance(cfg, p) for p in presets))
     return min(range(len(groups)), key=key)
 
@@ -680,6 +690,9 @@ def make_table(kind, groups, ref, args):
     """Table `kind` from the evaluations done: {"title", "sections": [{"title", "rows"}]}, each row with its seeds'
     numbers, mean and range, and its verdict against the Ours row of the same variant ("vs_ours")."""
     labels, sections = group_labels(groups, ref), {}
+    if kind == "main":  # a row is a model and the preset that trained it
+        labels = [f"{NAMES[process(g[0].cfg)]}, {g[0].run.get('preset', 'cpu')} preset" + (" (Ours)" if k == ref else "")
+                  for k, g in enumerate(groups)]
     for section, gi, vi, label, p in table_cells(kind, groups, args):
         s = sections.setdefault(section, {"title": section, "trivial": [], "rows": [], "ours": {}})
         row = seed_row(labels[gi] + (f": {label}" if label else ""), groups[gi], p)
@@ -730,7 +743,8 @@ def misfit(kind, groups, ref, k):
     a MOVIN row beside Point2Pose: the first MOVIN row) outside ROW_FIELDS[kind]; [] for a row of table kind."""
     ours, cfg = groups[ref][0].cfg, groups[k][0].cfg
     base = ours if cfg.model == ours.model else next(g[0].cfg for g in groups if g[0].cfg.model == cfg.model)
-    free, name = (ROW_FIELDS.get(kind, ()), "Ours") if cfg.model == ours.model else ((), "the first MOVIN row")
+    free, name = ((ROW_FIELDS.get(kind, ()), "Ours") if cfg.model == ours.model or kind == "main" else
+                  ((), "the first MOVIN row"))
     return [f"{f.name}={getattr(cfg, f.name)!r} ({name}: {getattr(base, f.name)!r})" for f in dataclasses.fields(cfg)
             if f.name not in free and getattr(cfg, f.name) != getattr(base, f.name)]
 

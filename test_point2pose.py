@@ -2322,6 +2322,20 @@ def test_the_seeds_of_a_config_are_one_row_with_their_mean_and_range_judged_agai
     assert "mean (range) over seeds 0 1" in capsys.readouterr().out
 
 
+def test_the_main_table_has_a_row_per_model_and_preset_in_three_protocols(trained, movin_trained, tmp_path, data_root):
+    good, paper = torch.load(trained / "best.pt", weights_only=True), Point2PoseConfig()
+    recipe = {k: getattr(paper, k) for k in sample.CPU_PRESET}             # no parameter depends on these fields
+    torch.save({**good, "config": {**good["config"], **recipe}, "run": {**good["run"], "preset": "paper"}},
+               tmp_path / "paper.pt")
+    rep = sample.main(["--table", "main", str(trained), str(tmp_path / "paper.pt"), str(movin_trained / "best.pt"),
+                       "--data-root", data_root, *QUICK])
+    sections = rep["tables"]["main"]["sections"]
+    assert [[r["label"] for r in s["rows"]] for s in sections] == [[
+        "Point2Pose_OT-CFM, cpu preset (Ours)", "Point2Pose_OT-CFM, paper preset", "MOVIN, cpu preset"]] * 3
+    assert [(p["history"], p["init"], p["split"]) for p in (s["rows"][0]["protocol"] for s in sections)] == [
+        ("gt", "gt", "test"), ("ar", "noise", "test"), ("ar", "noise", "long")]
+
+
 def test_a_run_named_twice_counts_once(trained, data_root):
     rep = sample.main(["--table", "t", str(trained), str(trained / "best.pt"), "--data-root", data_root, *QUICK])
     (row,) = rows(rep, "t")
