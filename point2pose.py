@@ -603,8 +603,8 @@ class Point2Pose(nn.Module):
     def loss(self, points, history, target, generator=None, rows=None, check_finite=True):
         """alg:algorithm_train: F_px, then i ~ Uniform, X_i = Perturb(X_gt, i), X_pred_i = denoise, eq:loss_fn.
         The paper draws i uniformly from [0, I] (train_i_closed); otherwise the sampler's levels: DM {1..I}, OT-CFM
-        {0..I-1}. rows (a slice): the rows whose loss is computed, with the whole batch's draws and OT plan (DDP).
-        check_finite: the inputs scanned for NaN / inf and a non-finite loss refused (ValueError)."""
+        {0..I-1}. rows (a slice): the rows whose loss is computed, with the whole batch's draws and OT plan (DDP);
+        check_finite: NaN / inf inputs and a non-finite loss refused (ValueError)."""
         cfg, rows = self.cfg, (slice(None) if rows is None else rows)
         points, history, target = self.check_inputs(points, history, target, check_finite)
         B = len(target)
@@ -951,8 +951,7 @@ class Point2PoseTracker:
             if tuple(pose.shape) != (B, T - 1, J, 9) or not pose.is_floating_point() or not torch.isfinite(pose).all():
                 raise ValueError(f"pose must be finite (J, 9), (T-1, J, 9) or (B, T-1, J, 9) = {(B, T - 1, J, 9)}, "
                                  f"got {tuple(pose.shape)} {pose.dtype}")
-            p = next(self.model.parameters())
-            self.history = pose.to(p.device, p.dtype).clone()
+            self.history = pose.to(next(self.model.parameters())).clone()   # the model's device and dtype
 
     def centred(self, clouds):
         """Raw clouds (a list of (n, 3)) -> the model's N points each, centred (b, N, 3), and the centres (b, 3)."""
@@ -970,8 +969,7 @@ class Point2PoseTracker:
                                  f"holding a body ({'millimetres?' if side > 10 else 'no body in it'})")
             out.append(sample_cloud(c.to(p.device, p.dtype), self.N, self.generator))
         P = torch.stack(out)                                              # (b, N, 3)
-        centre = P.mean(1)                                                # (b, 3)
-        return P - centre[:, None], centre
+        return P - P.mean(1, keepdim=True), P.mean(1)
 
     @torch.inference_mode()
     def step(self, points, streams=None):

@@ -117,7 +117,7 @@ def outputs(args):
     out = [(f, p) for f, p in (("--json", args.json), ("--plot", args.plot), ("--gif", args.gif),
                                ("--plot-drift", args.plot_drift)) if p]
     if args.plot_tables:
-        kinds = ONE_CHECKPOINT if args.tables else list(TABLES) if args.table == "all" else [args.table]
+        kinds = ONE_CHECKPOINT if args.tables else args.table
         out += [("--plot-tables", os.path.join(args.plot_tables, f"table_{k}.png")) for k in kinds]
     return out
 
@@ -982,8 +982,9 @@ def _output_flags(p):
     p.add_argument("--baseline-ckpt", metavar="CKPT", help="a MOVIN checkpoint (train.py --model movin): with --tables "
                    "its row joins tab:cmp_baselines and tab:cmp_baselines_ar; with --gif it is drawn beside the model; "
                    "with --plot-drift its curve joins the plot (at its own T)")
-    p.add_argument("--table", choices=(*TABLES, "all"), default=None, metavar="K",
-                   help=f"evaluate the RUNs into table K ({', '.join(TABLES)}, or all), one row per config, the runs "
+    p.add_argument("--table", type=table_kinds, default=None, metavar="K",
+                   help=f"evaluate the RUNs into table K ({', '.join(TABLES)}; several joined by commas, or all: each "
+                        "run's protocol evaluated once for all of them), one row per config, the runs "
                         "of a config (different seeds) as mean and range, each row against Ours (tie / better / worse)")
     p.add_argument("runs", nargs="*", metavar="RUN", help="--table's runs: train.py --out folders (RUN/best.pt) or checkpoints")
     p.add_argument("--plot-tables", metavar="DIR", help="with --table or --tables: DIR/table_<K>.png per table, bars of "
@@ -998,6 +999,15 @@ def _output_flags(p):
     p.add_argument("--bench", action="store_true", help="streaming inference fps (B=1) and batched throughput, DM and OT-CFM "
                    "(an untrained cpu-preset model without --ckpt)")
     p.add_argument("--bench-frames", type=data.POSITIVE, default=30, help="streamed frames in --bench (default: 30)")
+
+
+def table_kinds(s):
+    """--table's argument: K, K1,K2,... or all -> the list of TABLES keys."""
+    kinds = list(TABLES) if s == "all" else s.split(",")
+    bad = [k for k in kinds if k not in TABLES]
+    if bad:
+        raise argparse.ArgumentTypeError(f"no table {', '.join(map(repr, bad))}; choose from {', '.join(TABLES)} or all")
+    return kinds
 
 
 def build_parser():
@@ -1160,7 +1170,7 @@ def table_command(args, device, report):
     evs, bad = load_runs(args.runs, args, device)
     if not evs:
         raise SystemExit(1)  # each run's error line is printed
-    report["tables"], refused = tables(list(TABLES) if args.table == "all" else [args.table], evs, args)
+    report["tables"], refused = tables(args.table, evs, args)
     return bad + refused
 
 

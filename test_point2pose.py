@@ -1965,7 +1965,8 @@ def test_train_refuses_bad_flags_before_anything_loads_or_is_written(tmp_path, c
     (["--table", "t"], "--table K takes the runs to evaluate: --table K RUN [RUN ...]"),
     (["{tmp}/run"], "{tmp}/run: a RUN is evaluated by --table K (or give --ckpt PATH)"),
     (["--table", "t", "{tmp}/run"], "--table K RUN... takes its checkpoints as RUNs; leave --ckpt out"),
-    (["--table", "tab:ablation", "{tmp}/run"], "argument --table: invalid choice: 'tab:ablation'"),
+    (["--table", "tab:ablation", "{tmp}/run"], "argument --table: no table 'tab:ablation'; choose from cmp_baselines"),
+    (["--table", "t,sprase", "{tmp}/run"], "argument --table: no table 'sprase'"),
     (["--plot-tables", "{tmp}/bars"], "--plot-tables draws the tables of --table K RUN... or --ckpt PATH --tables"),
     (["--plot-drift", "/sys/d.png"], "cannot write in /sys"),
 ])
@@ -2334,6 +2335,15 @@ def test_the_main_table_has_a_row_per_model_and_preset_in_three_protocols(traine
         "Point2Pose_OT-CFM, cpu preset (Ours)", "Point2Pose_OT-CFM, paper preset", "MOVIN, cpu preset"]] * 3
     assert [(p["history"], p["init"], p["split"]) for p in (s["rows"][0]["protocol"] for s in sections)] == [
         ("gt", "gt", "test"), ("ar", "noise", "test"), ("ar", "noise", "long")]
+
+
+def test_tables_joined_by_commas_are_the_tables_asked_alone(trained, other_runs, data_root):
+    both = sample.main(["--table", "t,supp_ablation", str(trained), str(other_runs["seed1"]), "--data-root", data_root,
+                        *QUICK])
+    assert list(both["tables"]) == ["t", "supp_ablation"]
+    alone = sample.main(["--table", "supp_ablation", str(trained), str(other_runs["seed1"]), "--data-root", data_root,
+                         *QUICK])
+    assert both["tables"]["supp_ablation"] == alone["tables"]["supp_ablation"]
 
 
 def test_a_run_named_twice_counts_once(trained, data_root):
