@@ -2064,7 +2064,7 @@ def test_train_refuses_an_out_it_cannot_or_should_not_write(trained, tmp_path, s
 @pytest.mark.parametrize("flags, message", [(["--T", "13"], "fewer than T = 13"), (["--dataset", "foo"], "--dataset")])
 def test_a_refused_run_leaves_no_folder_it_created(tmp_path, data_root, capsys, flags, message):
     code, err = run_main(train, capsys, *train_args(tmp_path / "new" / "out", data_root, *flags))
-    assert code in (1, 2) and not (tmp_path / "new").exists()
+    assert code == {"--T": 1, "--dataset": 2}[flags[0]] and not (tmp_path / "new").exists()
     one_line(err, message)
 
 
@@ -2132,6 +2132,7 @@ def test_overwrite_keeps_the_old_run_until_the_new_one_writes_its_first_checkpoi
     monkeypatch.setattr(point2pose.Point2Pose, "loss", lambda self, *a, **k: real_loss(self, *a, **k) * float("nan"))
     with pytest.raises(SystemExit) as e:
         train.main(train_args(tmp_path, data_root, "--epochs", "1", "--overwrite"))
+    assert e.value.code.endswith(f"the old run in {tmp_path} is kept as it was (this run wrote no checkpoint)")
     assert "non-finite loss" in e.value.code and _files(tmp_path) == before   # best.pt, last.pt, log.jsonl as they were
 
 

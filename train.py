@@ -393,6 +393,8 @@ def check_dataset(parser, spec):
     """npz:TRAIN.npz,VAL.npz must name two files: on the training file itself, best.pt would be chosen by what the
     model has learnt. One file by two paths, or a hard link, is one file (os.path.samefile)."""
     paths = spec[4:].split(",") if spec.startswith("npz:") else []
+    if spec != "toy" and len(paths) != 2:
+        parser.error(f"--dataset must be toy or npz:TRAIN.npz,VAL.npz, got {spec!r}")
     if len(paths) != 2:
         return
     same = os.path.samefile(*paths) if all(map(os.path.isfile, paths)) else len(set(data_files(spec))) == 1
@@ -851,8 +853,8 @@ def log(s, rec):
     except OSError as e:
         with contextlib.suppress(OSError):
             s.log_file.truncate(end)
-        kept = f"; {s.last_path} is kept" if os.path.exists(s.last_path) else ""
-        raise SystemExit(f"error: could not write {s.log_path} ({e.strerror or e}); its earlier records are whole{kept}")
+        raise SystemExit(f"error: could not write {s.log_path} ({e.strerror or e}); its earlier records are whole, "
+                         f"{kept(s)}")
 
 
 def say(s, line):
@@ -912,10 +914,16 @@ def evaluate_here(s):
         checkpoint(s, s.best_path)
 
 
+def kept(s):
+    """What --out holds for a run that stops on a failure, in words."""
+    if s.old_run:  # --overwrite before this run's first checkpoint
+        return f"the old run in {s.args.out} is kept as it was (this run wrote no checkpoint)"
+    return f"the last good checkpoint is {s.last_path}" if os.path.exists(s.last_path) else "no checkpoint was written yet"
+
+
 def non_finite(s, what):
-    """Stop the run before anything more is written: one error line naming the last good checkpoint."""
-    kept = f"the last good checkpoint is {s.last_path}" if os.path.exists(s.last_path) else "no checkpoint was written yet"
-    raise SystemExit(f"error: non-finite {what} at step {s.step}; stopping, {kept}")
+    """Stop the run before anything more is written: one error line naming what is kept."""
+    raise SystemExit(f"error: non-finite {what} at step {s.step}; stopping, {kept(s)}")
 
 
 def read_loss(s, loss, interrupted):
