@@ -736,7 +736,7 @@ class Movin(nn.Module):
     def __init__(self, cfg):
         super().__init__()
         self.cfg, d, dz, J = cfg, cfg.d_model, cfg.z_dim, cfg.J
-        self.sa1 = mlp(6, 64, 128, last_act=True)                         # per point of a ball: [xyz - centre; xyz]
+        self.sa1 = mlp(6, 64, 128)                                        # per point of a ball: [xyz - centre; xyz]
         self.sa2 = mlp(128 + 3, 256, d)                                   # global SA over the G centres
         self.pose_enc = mlp(J * 9, 256, d)                                # X_(t-1) (J, 9) -> one token
         self.pos_t = nn.Parameter(torch.zeros(cfg.T + 1, d))              # positions: T clouds, then the pose
@@ -759,7 +759,8 @@ class Movin(nn.Module):
         centres = gather_points(flat, farthest_point_sample(flat, min(cfg.G, N)))      # (BT, G, 3)
         ball = gather_points(flat, ball_query(centres, flat, cfg.sa_radius, cfg.sa_nsample))  # (BT, G, ns, 3)
         h = self.sa1(torch.cat([(ball - centres[:, :, None]) / cfg.sa_radius, ball], -1))    # (BT, G, ns, 128)
-        f_p = maxpool(self.sa2(torch.cat([maxpool(h, 2), centres], -1)), 1).view(B, T, -1)   # (B, T, d)
+        h = F.relu(maxpool(h, 2))                        # the SA's last ReLU after its max: as in PointEncoder.features
+        f_p = maxpool(self.sa2(torch.cat([h, centres], -1)), 1).view(B, T, -1)             # (B, T, d)
         f_x = self.pose_enc(history[:, -1].flatten(1))[:, None]                         # (B, 1, d)
         tokens = self.temporal(torch.cat([f_p, f_x], 1) + torch.cat([self.pos_t[cfg.T - T:cfg.T], self.pos_t[cfg.T:]]))
         return torch.cat([tokens[:, -2], tokens[:, -1]], -1)                            # c (B, 2 d)
