@@ -1726,11 +1726,12 @@ def test_two_torchrun_processes_stopped_and_resumed_give_the_one_process_losses(
     assert np.allclose(loss_two, loss_one, rtol=1e-5, atol=0), (loss_two, loss_one)
 
 
-def test_a_global_batch_that_the_processes_cannot_share_evenly_is_refused(monkeypatch):
+def test_a_global_batch_that_the_processes_cannot_share_evenly_is_refused(monkeypatch, capsys):
     monkeypatch.setenv("WORLD_SIZE", "3")
     with pytest.raises(SystemExit) as e:
         train.init_distributed("cpu", 8)
-    assert "--batch-size 8 is the global batch; it must be divisible by the 3 processes" in str(e.value.code)
+    assert e.value.code == 2        # a refused flag
+    one_line(capsys.readouterr().err, "--batch-size 8 is the global batch; it must be divisible by the 3 processes")
 
 
 def test_ctrl_c_saves_then_exits(tmp_path, data_root, monkeypatch):
@@ -2038,7 +2039,7 @@ def test_train_takes_a_15_joint_skeleton_from_the_file(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:                              # an explicit skeleton must agree
         train.main(["--out", str(tmp_path / "run2"), "--dataset", spec, "--J", "24", "--parents=" + ",".join(
             map(str, data.PARENTS)), *TINY])
-    assert "the data's skeleton has J=15" in str(e.value.code) and not os.listdir(tmp_path / "run2")
+    assert "the data's skeleton has J=15" in str(e.value.code) and not (tmp_path / "run2").exists()
 
 
 @pytest.mark.parametrize("setup, flags, message", [
@@ -2912,6 +2913,8 @@ def test_a_read_only_or_full_out_or_data_root_is_one_line_before_the_data_loads(
                 raise OSError(30, "Read-only file system")
             return real_probe(d)
         monkeypatch.setattr(data, "probe_dir", read_only)
+        if flag == "--out":  # an existing folder (a new one is probed in its nearest existing parent)
+            os.makedirs(where)
         args = {"--out": tmp_path / "out", "--data-root": tmp_path / "cache", flag: where}
         code, err = run_main(train, capsys, *itertools.chain(*args.items()), "--data-size", "tiny", *TINY)
         assert code == 1 and not (tmp_path / "cache").exists() and not _files(tmp_path)
