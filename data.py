@@ -2055,6 +2055,14 @@ def number(lo=None, hi=None, integer=True, open_lo=False):
 POSITIVE, NONNEGATIVE = number(1), number(0)
 
 
+def dataset_spec(s):
+    """argparse type= of --dataset: toy, or npz: and one or two .npz files (train.py takes TRAIN,VAL)."""
+    paths = s[4:].split(",") if s.startswith("npz:") else []
+    if s != "toy" and not (1 <= len(paths) <= 2 and all(paths)):
+        raise argparse.ArgumentTypeError(f"must be toy or npz:FILE.npz[,FILE.npz], got {s!r}")
+    return s
+
+
 def boolean(s):
     """argparse type= of a BOOL flag: true / false (also 1 / 0, yes / no, on / off)."""
     if s.lower() in ("1", "true", "yes", "on"):

@@ -794,7 +794,8 @@ class Movin(nn.Module):
     def loss(self, points, history, target, generator=None, rows=None, check_finite=True):
         """L = reconstruction + beta KL (the negative ELBO with a weighted KL). Returns a scalar."""
         rec, kl = self.terms(points, history, target, generator, rows, check_finite)
-        return finite(rec + self.cfg.beta * kl, "loss", points) if check_finite else rec + self.cfg.beta * kl
+        loss = rec + self.cfg.beta * kl
+        return finite(loss, "loss", points) if check_finite else loss
 
     forward = loss
 
@@ -970,7 +971,8 @@ class Point2PoseTracker:
                                  f"holding a body ({'millimetres?' if side > 10 else 'no body in it'})")
             out.append(sample_cloud(c.to(p.device, p.dtype), self.N, self.generator))
         P = torch.stack(out)                                              # (b, N, 3)
-        return P - P.mean(1, keepdim=True), P.mean(1)
+        centre = P.mean(1)                                                # (b, 3)
+        return P - centre[:, None], centre
 
     @torch.inference_mode()
     def step(self, points, streams=None):

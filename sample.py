@@ -969,7 +969,8 @@ def _data_flags(p):
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"), help="default: auto (cuda if available)")
     p.add_argument("--threads", type=data.NONNEGATIVE, default=0,
                    help="torch CPU threads (default 0: torch's default; 1 helps on a shared CPU)")
-    p.add_argument("--dataset", default=None, help="toy or npz:[TRAIN.npz,]TEST.npz (default: the checkpoint's)")
+    p.add_argument("--dataset", type=data.dataset_spec, default=None,
+                   help="toy or npz:[TRAIN.npz,]TEST.npz (default: the checkpoint's)")
     p.add_argument("--data-size", default=None, choices=("tiny", "default", "full"), help="toy data size (default: the checkpoint's)")
     p.add_argument("--data-root", default="data_cache", help="cache folder of the toy data (default: data_cache)")
     p.add_argument("--gpc", type=data.boolean, nargs="?", const=True, default=None, metavar="BOOL",

@@ -1968,6 +1968,7 @@ def test_train_refuses_bad_flags_before_anything_loads_or_is_written(tmp_path, c
     (["--table", "t", "{tmp}/run"], "--table K RUN... takes its checkpoints as RUNs; leave --ckpt out"),
     (["--table", "tab:ablation", "{tmp}/run"], "argument --table: no table 'tab:ablation'; choose from cmp_baselines"),
     (["--table", "t,sprase", "{tmp}/run"], "argument --table: no table 'sprase'"),
+    (["--dataset", "foo"], "argument --dataset: must be toy or npz:FILE.npz[,FILE.npz], got 'foo'"),
     (["--plot-tables", "{tmp}/bars"], "--plot-tables draws the tables of --table K RUN... or --ckpt PATH --tables"),
     (["--plot-drift", "/sys/d.png"], "cannot write in /sys"),
 ])
@@ -2062,7 +2063,8 @@ def test_train_refuses_an_out_it_cannot_or_should_not_write(trained, tmp_path, s
     one_line(err, message)
 
 
-@pytest.mark.parametrize("flags, message", [(["--T", "13"], "fewer than T = 13"), (["--dataset", "foo"], "--dataset")])
+@pytest.mark.parametrize("flags, message", [(["--T", "13"], "fewer than T = 13"),
+                                            (["--dataset", "foo"], "argument --dataset: must be toy or npz:")])
 def test_a_refused_run_leaves_no_folder_it_created(tmp_path, data_root, capsys, flags, message):
     code, err = run_main(train, capsys, *train_args(tmp_path / "new" / "out", data_root, *flags))
     assert code == {"--T": 1, "--dataset": 2}[flags[0]] and not (tmp_path / "new").exists()

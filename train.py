@@ -222,9 +222,11 @@ def add_data_flags(p, training):
     """--dataset, --data-size and --data-root; for training also --views and --gpc (sample.py reads those from
     the checkpoint and overrides --gpc with its own BOOL flag)."""
     if training:
-        p.add_argument("--dataset", default=None, help="toy or npz:TRAIN.npz,VAL.npz (data.NPZ_LAYOUT; default: toy)")
+        p.add_argument("--dataset", type=data.dataset_spec, default=None,
+                       help="toy or npz:TRAIN.npz,VAL.npz (data.NPZ_LAYOUT; default: toy)")
     else:
-        p.add_argument("--dataset", default=None, help="toy or npz:[TRAIN.npz,]TEST.npz (default: the checkpoint's)")
+        p.add_argument("--dataset", type=data.dataset_spec, default=None,
+                       help="toy or npz:[TRAIN.npz,]TEST.npz (default: the checkpoint's)")
     p.add_argument("--data-size", default=None, choices=("tiny", "default", "full"),
                    help="toy data size (default: " + ("default)" if training else "the checkpoint's)"))
     p.add_argument("--data-root", default="data_cache", help="cache folder of the toy data (default: data_cache)")
@@ -393,8 +395,8 @@ def check_dataset(parser, spec):
     """npz:TRAIN.npz,VAL.npz must name two files: on the training file itself, best.pt would be chosen by what the
     model has learnt. One file by two paths, or a hard link, is one file (os.path.samefile)."""
     paths = spec[4:].split(",") if spec.startswith("npz:") else []
-    if spec != "toy" and len(paths) != 2:
-        parser.error(f"--dataset must be toy or npz:TRAIN.npz,VAL.npz, got {spec!r}")
+    if spec.startswith("npz:") and len(paths) != 2:
+        parser.error(f"training on npz data needs --dataset npz:TRAIN.npz,VAL.npz, got {spec!r}")
     if len(paths) != 2:
         return
     same = os.path.samefile(*paths) if all(map(os.path.isfile, paths)) else len(set(data_files(spec))) == 1
