@@ -166,8 +166,8 @@ def farthest_point_sample(points, n):
 
 
 def square_distance(a, b):
-    """Pairwise squared distances, exact (no |a|^2 + |b|^2 - 2ab cancellation): a (B, G, 3), b (B, N, 3) -> (B, G, N).
-    Summed coordinate by coordinate: a sum over the last dim of a (B, G, N, 3) difference is 3x slower on the CPU."""
+    """Pairwise squared distances, exact (no |a|^2 + |b|^2 - 2ab cancellation), summed coordinate by coordinate
+    (no (B, G, N, 3) difference): a (B, G, 3), b (B, N, 3) -> (B, G, N)."""
     return sum((a[:, :, None, c] - b[:, None, :, c]) ** 2 for c in range(a.shape[-1]))
 
 
@@ -232,8 +232,8 @@ def mlp(*widths, last_act=False):
 
 
 def maxpool(x, dim):
-    """Max over one dim (PointNet's symmetric function). max(dim) back-propagates to one index per output (amax's
-    backward spreads over ties, ~10x slower on the CPU); without a gradient amax finds the same values faster."""
+    """Max over one dim (PointNet's symmetric function): max(dim)'s gradient goes to one index (amax's spreads over
+    ties, slower); without a gradient amax gives the same values faster."""
     return x.max(dim)[0] if x.requires_grad else x.amax(dim)
 
 
@@ -395,9 +395,8 @@ class Denoiser(nn.Module):
         self.f_w = nn.Sequential(nn.LayerNorm(d), mlp(d, d, d_x))
 
     def keys(self, ctx):
-        """K = V = f^K(context) + the per-joint positions, each block's (`AttnBlock.keys`): ctx (..., J, d_ctx) ->
-        a list of (..., heads, J, d/heads). They depend on the context alone, so a sampling chain computes them
-        once per context (eq:coordinate_attn_qkv, eq:rotation_attn_qkv)."""
+        """K = V = f^K(context) + the per-joint positions, per block (eq:coordinate_attn_qkv, eq:rotation_attn_qkv):
+        ctx (..., J, d_ctx) -> [(..., heads, J, d/heads)]; a function of the context, so a chain computes them once."""
         c = self.f_k(ctx) + self.pos
         return [block.keys(c) for block in self.blocks]
 
@@ -501,15 +500,10 @@ def mpjpe(pred_joints, gt_joints):
     return float((pred_joints - gt_joints).norm(dim=-1).mean() * 1000)
 
 
-def geodesic_angle(pred_6d, gt_6d):
-    """Per-joint geodesic angle (radians) between the rotations of two 6D tensors (..., 6) -> (...)."""
-    R = rotation_6d_to_matrix(pred_6d).transpose(-1, -2) @ rotation_6d_to_matrix(gt_6d)
-    return ((R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1).acos()   # cos -> angle
-
-
 def angular_error(pred_6d, gt_6d):
-    """Mean geodesic angle between predicted and ground-truth joint rotations, in degrees."""
-    return float(geodesic_angle(pred_6d, gt_6d).mean() * 180 / math.pi)
+    """Mean geodesic angle between predicted and ground-truth joint rotations (..., 6), in degrees."""
+    R = rotation_6d_to_matrix(pred_6d).transpose(-1, -2) @ rotation_6d_to_matrix(gt_6d)
+    return float(((R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1).acos().mean() * 180 / math.pi)
 
 
 def pose_errors(pred, gt):
