@@ -218,24 +218,19 @@ def add_machine_flags(p):
                    help="torch CPU threads (default 0: torch's default; 1 helps on a shared CPU)")
 
 
-def add_data_flags(p, training):
-    """--dataset, --data-size and --data-root; for training also --views and --gpc (sample.py reads those from
-    the checkpoint and overrides --gpc with its own BOOL flag)."""
-    if training:
-        p.add_argument("--dataset", type=data.dataset_spec, default=None,
-                       help="toy or npz:TRAIN.npz,VAL.npz (data.NPZ_LAYOUT; default: toy)")
-    else:
-        p.add_argument("--dataset", type=data.dataset_spec, default=None,
-                       help="toy or npz:[TRAIN.npz,]TEST.npz (default: the checkpoint's)")
+def add_data_flags(p):
+    """--dataset, --data-size, --data-root, --views and --gpc (sample.py has its own data flags: it reads the
+    toy's from the checkpoint and overrides --gpc with its own BOOL flag)."""
+    p.add_argument("--dataset", type=data.dataset_spec, default=None,
+                   help="toy or npz:TRAIN.npz,VAL.npz (data.NPZ_LAYOUT; default: toy)")
     p.add_argument("--data-size", default=None, choices=("tiny", "default", "full"),
-                   help="toy data size (default: " + ("default)" if training else "the checkpoint's)"))
+                   help="toy data size (default: default)")
     p.add_argument("--data-root", default="data_cache", help="cache folder of the toy data (default: data_cache)")
-    if training:
-        p.add_argument("--views", type=number(1, 4), default=None,
-                       help="toy sensors fused per frame, 1 to 4 (default: 1, as in the paper)")
-        p.add_argument("--gpc", action="store_true", default=None,
-                       help="filter every cloud with GPC (sec:supp_gpc, data.gpc) before FPS, as the paper does for the "
-                            "noisy LiDARHuman26M; recorded in the checkpoint, so sample.py applies it too")
+    p.add_argument("--views", type=number(1, 4), default=None,
+                   help="toy sensors fused per frame, 1 to 4 (default: 1, as in the paper)")
+    p.add_argument("--gpc", action="store_true", default=None,
+                   help="filter every cloud with GPC (sec:supp_gpc, data.gpc) before FPS, as the paper does for the "
+                        "noisy LiDARHuman26M; recorded in the checkpoint, so sample.py applies it too")
 
 
 def config_parser():
@@ -245,7 +240,7 @@ def config_parser():
     p.add_argument("--preset", default=None, choices=sorted(PRESETS),
                    help="cpu (default): the paper plus the additions listed in train.PRESETS, sized for a "
                         "15-minute CPU run; paper: Point2PoseConfig() as the paper writes it. Flags override it")
-    add_data_flags(p, training=True)
+    add_data_flags(p)
     add_config_flags(p)
     return p
 
