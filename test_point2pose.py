@@ -611,6 +611,7 @@ def test_the_configs_defaults_are_the_papers_model_and_the_cpu_preset_lists_its_
     assert cfg.rotation_residual and cfg.train_i_closed and cfg.eta == 1   # eq:rotation_attn; i ~ U[0, I]; sigma_t
     assert not (cfg.heading_frame or cfg.history_noise_p or cfg.history_jitter or cfg.history_turn_p or cfg.history_self_p)
     assert train.PRESETS["paper"] == {"epochs": 20} and train.MOVIN_PRESETS["paper"]["epochs"] == 60   # MVPose3D's
+    assert train.MOVIN_PRESETS["cpu"]["epochs"] == 3 * train.PRESETS["cpu"]["epochs"]           # its 3 : 1
     cpu = Point2PoseConfig(**train.PRESETS["cpu"])
     differ = {f.name for f in dataclasses.fields(cfg) if getattr(cfg, f.name) != getattr(cpu, f.name)}
     assert differ == set(train.PRESETS["cpu"])

@@ -18,9 +18,8 @@ histories among them, chosen by val rollouts from noise) and the heading frame; 
 The history augmentations are this file's training recipe (augment_history, own_error_history: not in
 the paper); the heading frame and its training jitter are the model's (point2pose.to_heading_frame).
 --model movin trains the baseline MOVIN (point2pose.Movin) with MOVIN_PRESETS instead: the paper's lr 1e-4
-and no schedule (sec:supp_exp_detail), 60 epochs with --preset paper; with --preset cpu the epochs are
-chosen so that its run costs about the wall time of Point2Pose's default run (a MOVIN step is cheaper: one
-pass, no denoiser iterations), 12 epochs.
+and no schedule (sec:supp_exp_detail), 60 epochs with --preset paper; with --preset cpu 21, three times
+Point2Pose's 7 as the paper's 60 are its 20, and the cpu preset's history recipe.
 Validation (and best.pt) uses the "val" split, whose subjects are neither trained on nor tested.
 Every field of Point2PoseConfig is a flag (its range and choices from the field's metadata); the resolved
 config is printed at start and stored in the checkpoint, which is a plain dict read back with
@@ -84,12 +83,12 @@ PRESETS = {
 }
 
 # MOVIN's presets replace PRESETS when model == "movin" (train.py --model movin): the paper trains it at lr 1e-4
-# with no schedule (sec:supp_exp_detail: 60 epochs on MVPose3D, whose budgets "paper" takes); "cpu" gives it 12
-# epochs and the cpu preset's history recipe, the part of that preset that applies to a model reading X_(t-1) (it
+# with no schedule (sec:supp_exp_detail: 60 epochs on MVPose3D, whose budgets "paper" takes); "cpu" gives it 21
+# epochs (the paper's 3 : 1) and the cpu preset's history recipe, the part of that preset that applies to a model reading X_(t-1) (it
 # has no heading frame, rotation residual or levels).
 MOVIN_PRESETS = {
     "paper": dict(model="movin", epochs=60),
-    "cpu": dict(model="movin", epochs=12, **{k: v for k, v in PRESETS["cpu"].items() if k.startswith("history_")}),
+    "cpu": dict(model="movin", epochs=21, **{k: v for k, v in PRESETS["cpu"].items() if k.startswith("history_")}),
 }
 
 
