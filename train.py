@@ -83,12 +83,13 @@ PRESETS = {
 }
 
 # MOVIN's presets replace PRESETS when model == "movin" (train.py --model movin): the paper trains it at lr 1e-4
-# with no schedule (sec:supp_exp_detail: 60 epochs on MVPose3D, whose budgets "paper" takes); "cpu" gives it 21
-# epochs (the paper's 3 : 1) and the cpu preset's history recipe, the part of that preset that applies to a model reading X_(t-1) (it
-# has no heading frame, rotation residual or levels).
+# with no schedule (sec:supp_exp_detail: 60 epochs on MVPose3D, whose budgets "paper" takes); "cpu" gives it
+# three times the cpu preset's epochs (the paper's 3 : 1) and its history recipe, the part of that preset that
+# applies to a model reading X_(t-1) (it has no heading frame, rotation residual or levels).
 MOVIN_PRESETS = {
     "paper": dict(model="movin", epochs=60),
-    "cpu": dict(model="movin", epochs=21, **{k: v for k, v in PRESETS["cpu"].items() if k.startswith("history_")}),
+    "cpu": dict(model="movin", epochs=3 * PRESETS["cpu"]["epochs"],
+                **{k: v for k, v in PRESETS["cpu"].items() if k.startswith("history_")}),
 }
 
 
