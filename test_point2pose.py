@@ -3,6 +3,7 @@ sample.py). Run: python -m pytest -q test_point2pose.py (-m "not slow": without 
 and data builds, in about half a minute)"""
 import ast
 import contextlib
+import copy
 import dataclasses
 import inspect
 import itertools
@@ -133,6 +134,26 @@ def test_f_local_is_the_mini_pointnet_of_each_patch_on_its_points_and_the_patch_
     h = torch.cat([h, h.max(2, keepdim=True)[0].expand_as(h)], -1)                 # [h; max_M h] (B, G, M, 128)
     f_local = enc.local3(F.relu(enc.local2(h)).max(2)[0])                           # (B, G, k1)
     assert torch.allclose(enc.features(p)[0], f_local, atol=1e-5)
+
+
+@pytest.mark.parametrize("model", ["point2pose", "movin"])
+def test_set_abstraction_relu_after_the_max_equals_pointnet_pp_relu_per_point_values_and_gradients(model):
+    """PointNet++'s SA takes ReLU per point of a ball, then the max; the code takes the max, then ReLU (monotone).
+    A copy whose sa1 ends in a per-point ReLU is the SA as written (the later ReLU is then idempotent)."""
+    torch.manual_seed(0)
+    cfg = Point2PoseConfig(model=model, G=16, M=8, N=64, no_local=True)
+    fast = point2pose.build_model(cfg)
+    literal = copy.deepcopy(fast)
+    literal.point_encoder.sa1.append(torch.nn.ReLU()) if model == "point2pose" else literal.sa1.append(torch.nn.ReLU())
+    points = clouds(8, 64, seed=3).view(2, 4, 64, 3) - 0.5                          # (B, T, N, 3), about 1 m
+    history = torch.randn(2, 3, cfg.J, 9, generator=torch.Generator().manual_seed(1))
+    outs = [m.point_encoder(points) if model == "point2pose" else m.encode(points, history) for m in (fast, literal)]
+    assert torch.allclose(outs[0], outs[1], atol=1e-6)
+    for m, out in zip((fast, literal), outs):
+        out.square().sum().backward()
+    sa1 = [(m.point_encoder if model == "point2pose" else m).sa1 for m in (fast, literal)]
+    for a, b in zip(sa1[0].parameters(), sa1[1].parameters()):
+        assert a.grad.abs().sum() > 0 and torch.allclose(a.grad, b.grad, atol=1e-5)
 
 
 def test_rotation_6d_round_trip():
