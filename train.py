@@ -389,13 +389,12 @@ def data_files(spec):
 def check_dataset(parser, spec):
     """npz:TRAIN.npz,VAL.npz must name two files: on the training file itself, best.pt would be chosen by what the
     model has learnt. One file by two paths, or a hard link, is one file (os.path.samefile)."""
-    paths = spec[4:].split(",") if spec.startswith("npz:") else []
-    if spec.startswith("npz:") and len(paths) != 2:
-        parser.error(f"training on npz data needs --dataset npz:TRAIN.npz,VAL.npz, got {spec!r}")
-    if len(paths) != 2:
+    if not spec.startswith("npz:"):
         return
-    same = os.path.samefile(*paths) if all(map(os.path.isfile, paths)) else len(set(data_files(spec))) == 1
-    if same:
+    paths = data_files(spec)
+    if len(paths) != 2:
+        parser.error(f"training on npz data needs --dataset npz:TRAIN.npz,VAL.npz, got {spec!r}")
+    if os.path.samefile(*paths) if all(map(os.path.isfile, paths)) else paths[0] == paths[1]:
         parser.error(f"--dataset {spec}: training and validation are one file; best.pt would be chosen on the "
                      "training data: give another VAL.npz")
 
