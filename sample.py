@@ -536,7 +536,8 @@ def _ar_rows(paper_T1, with_N=False):
     return rows
 
 
-Table = collections.namedtuple("Table", "title sections movin trivial")  # movin: takes MOVIN rows; trivial: baselines
+# movin: takes MOVIN rows; trivial: baselines; recipes: a row is a model + its preset, free in every field
+Table = collections.namedtuple("Table", "title sections movin trivial recipes", defaults=(False,))
 GT, AR = "GT poses as previous frames", "own predictions as previous frames"
 TABLES = {
     "cmp_baselines": Table(f"tab:cmp_baselines ({GT})", [("", _gt_rows)], True, True),
@@ -552,7 +553,7 @@ TABLES = {
                     [("", _ar_rows(lambda cfg: SPARSE_T1.get(cfg.N, 3), with_N=True))], False, False),
     "main": Table("both presets and MOVIN, each as its preset trains it", [(GT, _gt_rows), ("rollouts from noise",
                   _noise_rows("test")), ("the long split's 10 s takes, rollouts from noise", _noise_rows("long"))],
-                  True, False),
+                  True, False, True),
     "additions": Table("the cpu preset's additions to the paper's model ({name})",
                        [(GT, _gt_rows), (AR, _ar_rows(lambda cfg: cfg.T))], False, False),
 }
@@ -563,8 +564,7 @@ ONE_CHECKPOINT = ("cmp_baselines", "cmp_baselines_ar", "cmp_lack_prior", "cmp_no
 PROCESS_FIELDS = ("generative", "schedule", "eta", "sigma")
 ROW_FIELDS = {"cmp_baselines": PROCESS_FIELDS, "cmp_baselines_ar": PROCESS_FIELDS, "t": ("T",), "sparse": ("N", "G", "M"),
               "ablation": SWITCHES + ("heading_frame",), "supp_ablation": SWITCHES + ("heading_frame",),
-              "additions": tuple(CPU_PRESET) + ("history_self_p",),
-              "main": tuple(f.name for f in dataclasses.fields(Point2PoseConfig))}   # rows are whole recipes
+              "additions": tuple(CPU_PRESET) + ("history_self_p",)}
 
 
 def load_runs(paths, args, device):
@@ -690,7 +690,7 @@ def make_table(kind, groups, ref, args):
     """Table `kind` from the evaluations done: {"title", "sections": [{"title", "rows"}]}, each row with its seeds'
     numbers, mean and range, and its verdict against the Ours row of the same variant ("vs_ours")."""
     labels, sections = group_labels(groups, ref), {}
-    if kind == "main":  # a row is a model and the preset that trained it
+    if TABLES[kind].recipes:
         labels = [f"{NAMES[process(g[0].cfg)]}, {g[0].run.get('preset', 'cpu')} preset" + (" (Ours)" if k == ref else "")
                   for k, g in enumerate(groups)]
     for section, gi, vi, label, p in table_cells(kind, groups, args):
@@ -741,10 +741,11 @@ def print_seed_table(title, rows):
 def misfit(kind, groups, ref, k):
     """The fields ('name=value (Ours: value)') in which row k's config differs from the row it is read against (Ours;
     a MOVIN row beside Point2Pose: the first MOVIN row) outside ROW_FIELDS[kind]; [] for a row of table kind."""
+    if TABLES[kind].recipes:
+        return []
     ours, cfg = groups[ref][0].cfg, groups[k][0].cfg
     base = ours if cfg.model == ours.model else next(g[0].cfg for g in groups if g[0].cfg.model == cfg.model)
-    free, name = ((ROW_FIELDS.get(kind, ()), "Ours") if cfg.model == ours.model or kind == "main" else
-                  ((), "the first MOVIN row"))
+    free, name = (ROW_FIELDS.get(kind, ()), "Ours") if cfg.model == ours.model else ((), "the first MOVIN row")
     return [f"{f.name}={getattr(cfg, f.name)!r} ({name}: {getattr(base, f.name)!r})" for f in dataclasses.fields(cfg)
             if f.name not in free and getattr(cfg, f.name) != getattr(base, f.name)]
 
