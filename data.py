@@ -1657,12 +1657,15 @@ def _quat_to_matrix(q):
 AMASS_WIDTHS = {72: "SMPL", 156: "SMPL-H", 165: "SMPL-X"}          # columns of `poses`: 3 per joint
 AMASS_LAYOUT = {"poses": "(F, 72) SMPL, (F, 156) SMPL-H or (F, 165) SMPL-X axis-angles",
                 "trans": "(F, 3) pelvis positions in metres", "mocap_framerate": "one number in [1, 1000] fps"}
+RATE_ALIAS = "mocap_frame_rate"                                     # the rate's name in AMASS's SMPL-X files
 
 
 def read_amass_arrays(path):
     """poses (F, W), trans (F, 3) and the framerate of an AMASS-layout file, checked before anything renders:
     ValueError with one line that names the file, the key and what was expected."""
-    z = read_npz(path, keys=AMASS_LAYOUT)
+    z = read_npz(path, keys=(*AMASS_LAYOUT, RATE_ALIAS))
+    if RATE_ALIAS in z:
+        z.setdefault("mocap_framerate", z.pop(RATE_ALIAS))
     for key, want in AMASS_LAYOUT.items():
         if key not in z:
             raise ValueError(f"{path}: missing key {key!r}, expected {key} {want} (AMASS layout)")
@@ -1935,7 +1938,7 @@ def build_parser():
                     help="seed of the whole set, or of --render-amass's bodies and sensors")
     ap.add_argument("--show", metavar="PATH", help="save a PNG of depth maps, segmented clouds and skeletons")
     ap.add_argument("--render-amass", nargs="+", metavar="IN.npz", help="SMPL pose files (AMASS layout: poses, trans, "
-                    "mocap_framerate), one sequence each, rendered by the toy's bodies and sensors")
+                    "mocap_framerate or mocap_frame_rate), one sequence each, rendered by the toy's bodies and sensors")
     ap.add_argument("--out", metavar="OUT.npz", help="--render-amass: the output, in the layout of NpzSequences")
     ap.add_argument("--fixed-sensor", action="store_true", help="--render-amass: the fixed sensors, not random ones")
     ap.add_argument("--overwrite", action="store_true", help="replace an existing --out or --show file (without it, "
