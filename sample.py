@@ -332,10 +332,12 @@ def print_summary(s, name, desc):
     for key, what in (("per_action", "family"), ("per_motion", "motion")):
         if key not in s:
             continue
-        print(f"  per {what} (MPJPE / PA-MPJPE mm / Ang. Err deg):  {'model':>14}{'repeat last':>22}{'const. vel.':>22}")
+        w = max([33] + [len(a) + 1 for a in s[key]])                 # an npz file's action names may be long
+        print(f"  per {what} (MPJPE / PA-MPJPE mm / Ang. Err deg):  {'model':>{w - 25}}{'repeat last':>23}"
+              f"{'const. vel.':>23}")
         for a, v in s[key].items():
-            cells = "".join(f"{v[k]['mpjpe']:>8.1f} /{v[k]['pa_mpjpe']:>5.1f} /{v[k]['angular']:>5.1f}" for k, _ in rows)
-            print(f"    {a:<33}{cells}")
+            cells = "".join(f" {v[k]['mpjpe']:>8.1f} /{v[k]['pa_mpjpe']:>5.1f} /{v[k]['angular']:>5.1f}" for k, _ in rows)
+            print(f"    {a:<{w}}{cells}")
     if "drift" in s:
         d, n = s["drift"], s["drift"]["span_frames"]
         print(f"  drift: mean MPJPE over the first {n} predicted frames {d['first_mpjpe']:.1f} mm, over the last {n} "
@@ -1109,7 +1111,8 @@ def main_summary(ev, args, report):
     """The protocol of the flags: the summary table, and the generalisation protocols where they apply."""
     summary, res, seqs = ev(args.history, args.init, args.infer_frames, args.points, args.noise, args.split)
     cfg, T1 = ev.cfg, args.infer_frames or ev.cfg.T
-    desc = (f"{ev.run.get('dataset', 'toy')} {args.split} split; history {args.history}"
+    dataset = args.dataset or ev.run.get("dataset", "toy")
+    desc = ((f"toy {args.split} split" if dataset == "toy" else dataset) + f"; history {args.history}"
             + (f" (init {args.init})" if args.history == "ar" else "")
             + f", T={cfg.T}->{T1}, N={args.points or cfg.N}, noise {args.noise:g} m, {args.steps or cfg.I} steps, "
               f"sampler {ev.method}")

@@ -11,6 +11,7 @@ import json
 import math
 import os
 import pickle
+import re
 import signal
 import subprocess
 import sys
@@ -1442,6 +1443,13 @@ def test_amass_is_resampled_to_30_fps(tmp_path):
     assert len(R45) == 7 and np.allclose(R45 @ np.swapaxes(R45, -1, -2), np.eye(3), atol=1e-9)
 
 
+def test_amass_smplx_files_name_the_rate_mocap_frame_rate_and_their_pickled_keys_are_not_read(tmp_path):
+    poses, trans = _amass_file(tmp_path / "smplh.npz", 12, 30, 165)
+    np.savez(tmp_path / "smplx.npz", poses=poses, trans=trans, mocap_frame_rate=np.array(30.0),
+             markers_latent_vids=np.array([{"a": 1}], dtype=object))   # an object array: it would need pickles
+    for got, want in zip(data.read_amass(tmp_path / "smplx.npz"), data.read_amass(tmp_path / "smplh.npz")):
+        np.testing.assert_array_equal(got, want)
+
 # --- plots --------------------------------------------------------------------------------------------------
 
 def test_plots_write_png_and_gif(tmp_path, tiny_train):
@@ -2642,6 +2650,19 @@ def test_a_checkpoint_on_data_of_another_skeleton_is_one_line_naming_both(tmp_pa
     assert code == 2
     one_line(err, "another skeleton: the checkpoint's has J=24 joints, the data's J=15")
 
+
+def test_the_summary_names_the_npz_file_it_evaluated_and_long_action_names_keep_their_columns(tmp_path, capsys):
+    long = "a_motion_capture_take_named_as_its_file_is"                 # longer than any toy family
+    arr = _npz_arrays(frames=(6, 5))
+    arr["actions"] = np.array([long] * 6 + ["walk"] * 5)
+    np.savez(tmp_path / "real.npz", **arr)
+    ckpt = _small_ckpt(tmp_path / "ours.pt")                           # trained on toy, evaluated on the file
+    capsys.readouterr()
+    sample.main(["--ckpt", str(ckpt), "--dataset", f"npz:{tmp_path / 'real.npz'}", "--steps", "1"])
+    out = capsys.readouterr().out.splitlines()
+    assert any(ln.startswith(f"Point2Pose_OT-CFM on npz:{tmp_path / 'real.npz'}; history gt") for ln in out)
+    cell = r"\s+\d+\.\d /\s*\d+\.\d /\s*\d+\.\d"                          # mpjpe / pa / angle, apart
+    assert sum(bool(re.fullmatch(rf"\s+({long}|walk)({cell}){{3}}", ln)) for ln in out) == 2, out
 
 def test_a_run_that_is_no_row_of_its_table_is_one_line_naming_it_and_the_field(tmp_path, capsys):
     np.savez(tmp_path / "test.npz", **_npz_arrays())
