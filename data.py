@@ -32,6 +32,7 @@ import multiprocessing as mp
 import os
 import signal
 import sys
+import textwrap
 import time
 import zipfile
 import zlib
@@ -1798,7 +1799,7 @@ def _draw_frame(ax, points, pred, gt, parents, title=""):
     c, r = (pts.max(0) + pts.min(0)) / 2, (pts.max(0) - pts.min(0)).max() / 2 + 0.05
     ax.set_xlim(c[0] - r, c[0] + r), ax.set_ylim(c[1] - r, c[1] + r), ax.set_zlim(c[2] - r, c[2] + r)
     ax.set_box_aspect((1, 1, 1))
-    ax.set_title(title, fontsize=8)
+    ax.set_title("\n".join(textwrap.wrap(title, 36)), fontsize=8)   # a long npz action name would run into the next
     ax.tick_params(labelsize=5)
 
 
