@@ -660,11 +660,13 @@ def group_labels(groups, ref):
 
 
 def table_cells(kind, groups, args):
-    """(section, row index, variant index, protocol label, Protocol) of every model cell of table `kind`."""
+    """(section, row index, variant index, protocol label, Protocol) of every model cell of table `kind`; on npz
+    data, none on the toy's other splits (the main table's long split)."""
     for section, rows in TABLES[kind].sections:
         for gi, g in enumerate(groups):
             for vi, (label, p) in enumerate(rows(g[0].cfg, args)):
-                yield section, gi, vi, label, p
+                if g[0].toy or p.split == "test":
+                    yield section, gi, vi, label, p
 
 
 def seed_stats(values):

@@ -2664,6 +2664,14 @@ def test_the_summary_names_the_npz_file_it_evaluated_and_long_action_names_keep_
     cell = r"\s+\d+\.\d /\s*\d+\.\d /\s*\d+\.\d"                          # mpjpe / pa / angle, apart
     assert sum(bool(re.fullmatch(rf"\s+({long}|walk)({cell}){{3}}", ln)) for ln in out) == 2, out
 
+def test_the_main_table_on_npz_data_leaves_out_the_toys_long_split(tmp_path):
+    np.savez(tmp_path / "test.npz", **_npz_arrays())
+    ours = _small_ckpt(tmp_path / "ours.pt")                           # trained on toy, evaluated on the file
+    sample.main(["--table", "main", str(ours), "--dataset", f"npz:{tmp_path / 'test.npz'}", "--steps", "1",
+                 "--json", str(tmp_path / "main.json")])
+    sections = json.load(open(tmp_path / "main.json"))["tables"]["main"]["sections"]
+    assert [s["title"] for s in sections] == [sample.GT, "rollouts from noise"]
+
 def test_a_run_that_is_no_row_of_its_table_is_one_line_naming_it_and_the_field(tmp_path, capsys):
     np.savez(tmp_path / "test.npz", **_npz_arrays())
     ours = _small_ckpt(tmp_path / "ours.pt", {"dataset": f"npz:{tmp_path / 'test.npz'}"})
