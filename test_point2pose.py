@@ -145,15 +145,18 @@ def test_set_abstraction_relu_after_the_max_equals_pointnet_pp_relu_per_point_va
     cfg = Point2PoseConfig(model=model, G=16, M=8, N=64, no_local=True)
     fast = point2pose.build_model(cfg)
     literal = copy.deepcopy(fast)
-    literal.point_encoder.sa1.append(torch.nn.ReLU()) if model == "point2pose" else literal.sa1.append(torch.nn.ReLU())
+
+    def sa1(m):                                                     # the first MLP of the SA, in either model
+        return (m.point_encoder if model == "point2pose" else m).sa1
+
+    sa1(literal).append(torch.nn.ReLU())
     points = clouds(8, 64, seed=3).view(2, 4, 64, 3) - 0.5                          # (B, T, N, 3), about 1 m
     history = torch.randn(2, 3, cfg.J, 9, generator=torch.Generator().manual_seed(1))
     outs = [m.point_encoder(points) if model == "point2pose" else m.encode(points, history) for m in (fast, literal)]
     assert torch.allclose(outs[0], outs[1], atol=1e-6)
     for m, out in zip((fast, literal), outs):
         out.square().sum().backward()
-    sa1 = [(m.point_encoder if model == "point2pose" else m).sa1 for m in (fast, literal)]
-    for a, b in zip(sa1[0].parameters(), sa1[1].parameters()):
+    for a, b in zip(sa1(fast).parameters(), sa1(literal).parameters()):
         assert a.grad.abs().sum() > 0 and torch.allclose(a.grad, b.grad, atol=1e-5)
 
 
@@ -1444,10 +1447,10 @@ def test_amass_is_resampled_to_30_fps(tmp_path):
 
 
 def test_amass_smplx_files_name_the_rate_mocap_frame_rate_and_their_pickled_keys_are_not_read(tmp_path):
-    poses, trans = _amass_file(tmp_path / "smplh.npz", 12, 30, 165)
+    poses, trans = _amass_file(tmp_path / "framerate.npz", 12, 30, 165)
     np.savez(tmp_path / "smplx.npz", poses=poses, trans=trans, mocap_frame_rate=np.array(30.0),
              markers_latent_vids=np.array([{"a": 1}], dtype=object))   # an object array: it would need pickles
-    for got, want in zip(data.read_amass(tmp_path / "smplx.npz"), data.read_amass(tmp_path / "smplh.npz")):
+    for got, want in zip(data.read_amass(tmp_path / "smplx.npz"), data.read_amass(tmp_path / "framerate.npz")):
         np.testing.assert_array_equal(got, want)
 
 # --- plots --------------------------------------------------------------------------------------------------
@@ -2663,6 +2666,7 @@ def test_the_summary_names_the_npz_file_it_evaluated_and_long_action_names_keep_
     assert any(ln.startswith(f"Point2Pose_OT-CFM on npz:{tmp_path / 'real.npz'}; history gt") for ln in out)
     cell = r"\s+\d+\.\d /\s*\d+\.\d /\s*\d+\.\d"                          # mpjpe / pa / angle, apart
     assert sum(bool(re.fullmatch(rf"\s+({long}|walk)({cell}){{3}}", ln)) for ln in out) == 2, out
+
 
 def test_the_main_table_on_npz_data_leaves_out_the_toys_long_split(tmp_path):
     np.savez(tmp_path / "test.npz", **_npz_arrays())
