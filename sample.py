@@ -356,7 +356,8 @@ class Evaluator:
     def __init__(self, path, model, cfg, ckpt, args, device, keep=True, tag=""):
         self.path, self.model, self.cfg, self.ckpt, self.args, self.device = path, model, cfg, ckpt, args, device
         self.run, self.keep, self.tag, self.cache = ckpt.get("run", {}), keep, tag, {}
-        self.toy = (args.dataset or self.run.get("dataset", "toy")) == "toy"   # the toy world and its splits
+        self.spec = args.dataset or self.run.get("dataset", "toy")      # the data evaluated: --dataset or the run's
+        self.toy = self.spec == "toy"                                      # the toy world and its splits
         self.method = process(cfg) if cfg.model == "movin" else args.method or cfg.generative
         self.steps = None if cfg.model == "movin" else args.steps   # MOVIN samples in one pass
 
@@ -718,7 +719,7 @@ def make_table(kind, groups, ref, args):
 
 def table_title(kind, ours):
     """The table's title, with the reference's name and data."""
-    where = "toy MVPose3D" if ours.toy else ours.args.dataset
+    where = "toy MVPose3D" if ours.toy else ours.spec
     title = TABLES[kind].title.format(name=NAMES[ours.method]) + f", {where}"
     if kind == "cmp_lack_prior":
         p = ours.cfg.history_noise_p
@@ -1113,8 +1114,7 @@ def main_summary(ev, args, report):
     """The protocol of the flags: the summary table, and the generalisation protocols where they apply."""
     summary, res, seqs = ev(args.history, args.init, args.infer_frames, args.points, args.noise, args.split)
     cfg, T1 = ev.cfg, args.infer_frames or ev.cfg.T
-    dataset = args.dataset or ev.run.get("dataset", "toy")
-    desc = ((f"toy {args.split} split" if dataset == "toy" else dataset) + f"; history {args.history}"
+    desc = ((f"toy {args.split} split" if ev.toy else ev.spec) + f"; history {args.history}"
             + (f" (init {args.init})" if args.history == "ar" else "")
             + f", T={cfg.T}->{T1}, N={args.points or cfg.N}, noise {args.noise:g} m, {args.steps or cfg.I} steps, "
               f"sampler {ev.method}")

@@ -1453,6 +1453,7 @@ def test_amass_smplx_files_name_the_rate_mocap_frame_rate_and_their_pickled_keys
     for got, want in zip(data.read_amass(tmp_path / "smplx.npz"), data.read_amass(tmp_path / "framerate.npz")):
         np.testing.assert_array_equal(got, want)
 
+
 # --- plots --------------------------------------------------------------------------------------------------
 
 def test_plots_write_png_and_gif(tmp_path, tiny_train):
@@ -2675,6 +2676,7 @@ def test_the_main_table_on_npz_data_leaves_out_the_toys_long_split(tmp_path):
                  "--json", str(tmp_path / "main.json")])
     sections = json.load(open(tmp_path / "main.json"))["tables"]["main"]["sections"]
     assert [s["title"] for s in sections] == [sample.GT, "rollouts from noise"]
+
 
 def test_a_run_that_is_no_row_of_its_table_is_one_line_naming_it_and_the_field(tmp_path, capsys):
     np.savez(tmp_path / "test.npz", **_npz_arrays())
