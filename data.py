@@ -1324,13 +1324,16 @@ def _worker_init():
 
 @contextlib.contextmanager
 def worker_pool(workers):
-    """A fork Pool of `workers` `_worker_init` processes, terminated on leaving; None for one worker (the caller
-    then maps in this process)."""
+    """A fork Pool of `workers` `_worker_init` processes, None for one worker (the caller then maps in this
+    process). Leaving normally, the workers end on the pool's sentinel (close, join): terminate's SIGTERM can
+    leave a worker blocked on the task queue, and join then waits for it forever. On an error or Ctrl-C, terminated."""
     if workers <= 1:
         yield None
         return
     with mp.get_context("fork").Pool(workers, initializer=_worker_init) as pool:
         yield pool
+        pool.close()
+        pool.join()
 
 
 def _subsample(clouds, N, seed):
